@@ -118,11 +118,12 @@ def latin_hypercube(key: jax.Array, n: int, box: Box = REGION, dtype=jnp.float32
 
     Each coordinate's range is cut into ``n`` equal strata and every stratum holds exactly one
     point: ``u[i, j] = (π_j(i) + U_ij) / n`` with an independent random permutation π_j per
-    dimension and ``U_ij ~ U(0, 1)``.
+    dimension and ``U_ij ~ U(0, 1)``. The permutations are argsorts of uniform keys (one sort;
+    ``jax.random.permutation`` under ``vmap`` costs seconds of compile time on the CPU).
     """
     d = box.dim
     k_perm, k_jit = jax.random.split(key)
-    perms = jax.vmap(lambda k: jax.random.permutation(k, n))(jax.random.split(k_perm, d))  # (d, n)
+    perms = jnp.argsort(jax.random.uniform(k_perm, (d, n)), axis=1)  # (d, n)
     jitter = jax.random.uniform(k_jit, (n, d), dtype=dtype)
     u = (perms.T.astype(dtype) + jitter) / n
     return from_unit(u, box)

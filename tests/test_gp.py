@@ -1,0 +1,227 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import assert_allclose
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from jax.test_util import check_grads
+
+from jaxus import gp
+
+SETTINGS = settings(max_examples=10, deadline=None)
+N_MAX = 12  # fixed buffer size: hypothesis varies the masked count, so nothing recompiles
+# jit whole functions: op-by-op dispatch compiles every primitive for every new shape
+posterior = jax.jit(gp.posterior, static_argnames=("features", "jitter"))
+lml = jax.jit(gp.log_marginal_likelihood, static_argnames=("features", "jitter"))
+
+
+def _params(ls, sv, nv, dtype=jnp.float64):
+    return gp.init_params(ls, sv, nv, dtype=dtype)
+
+
+def _data(seed, n, d=3, n_max=None, dtype=np.float64):
+    rng = np.random.default_rng(seed)
+    n_max = n_max or n
+    x = np.zeros((n_max, d), dtype)
+    y = np.full(n_max, np.nan, dtype)  # padding is NaN on purpose: it must never leak
+    x[:n] = rng.uniform(size=(n, d))
+    y[:n] = np.sin(3 * x[:n, 0]) + x[:n, 1] ** 2 + 0.05 * rng.normal(size=n)
+    mask = np.arange(n_max) < n
+    return gp.Data(jnp.asarray(x), jnp.asarray(y), jnp.asarray(mask))
+
+
+hyper = st.tuples(
+    st.floats(0.1, 3.0), st.floats(0.1, 5.0), st.floats(1e-3, 0.5), st.integers(0, 10_000)
+)
+
+
+@SETTINGS
+@given(hyper)
+def test_gram_symmetric_psd(h):
+    ls, sv, nv, seed = h
+    with jax.enable_x64(True):
+        x = jnp.asarray(np.random.default_rng(seed).uniform(size=(10, 4)))
+        k = gp.gram(_params(ls, sv, nv), x, x)
+        assert_allclose(k, k.T)
+        assert float(jnp.linalg.eigvalsh(k).min()) > -1e-9 * sv
+
+
+@SETTINGS
+@given(hyper, st.integers(1, 10))
+def test_posterior_variance_bounds(h, n):
+    ls, sv, nv, seed = h
+    with jax.enable_x64(True):
+        data = _data(seed, n, n_max=N_MAX)
+        xs = jnp.asarray(np.random.default_rng(seed + 1).uniform(-0.5, 1.5, size=(20, 3)))
+        mean, var = posterior(_params(ls, sv, nv), data, xs)
+        assert np.all(np.isfinite(mean))
+        assert float(var.min()) >= 0.0
+        assert float(var.max()) <= sv * (1 + 1e-9)
+
+
+def test_mean_interpolates_as_noise_vanishes():
+    with jax.enable_x64(True):
+        data = _data(0, 8)
+        errs = []
+        for noise in (1e-2, 1e-4, 1e-8):
+            mean, var = posterior(_params(0.3, 1.0, noise), data, data.x)
+            errs.append(float(jnp.max(jnp.abs(mean - data.y))))
+        assert errs[0] > errs[1] > errs[2]
+        assert errs[2] < 1e-5
+        _, var = posterior(_params(0.3, 1.0, 1e-8), data, data.x)
+        assert float(var.max()) < 1e-6
+
+
+@SETTINGS
+@given(hyper, st.integers(2, 10))
+def test_permutation_and_masked_padding_change_nothing(h, n):
+    ls, sv, nv, seed = h
+    pad = N_MAX - n
+    with jax.enable_x64(True):
+        params = _params(ls, sv, nv)
+        data = _data(seed, n)
+        padded = _data(seed, n, n_max=N_MAX)
+        # garbage in the padded rows' inputs too
+        padded = padded._replace(x=padded.x.at[n:].set(1e6))
+        perm = np.random.default_rng(seed).permutation(n + pad)
+        shuffled = gp.Data(padded.x[perm], padded.y[perm], padded.mask[perm])
+        xs = jnp.asarray(np.random.default_rng(seed + 2).uniform(size=(7, 3)))
+        ref_mean, ref_var = posterior(params, data, xs)
+        ref_lml = lml(params, data)
+        for other in (padded, shuffled):
+            mean, var = posterior(params, other, xs)
+            assert_allclose(mean, ref_mean, rtol=1e-7, atol=1e-9)
+            assert_allclose(var, ref_var, rtol=1e-7, atol=1e-9)
+            assert_allclose(lml(params, other), ref_lml, rtol=1e-9)
+
+
+def test_vmap_equals_loop():
+    datasets = [_data(s, 6, n_max=9, dtype=np.float32) for s in range(5)]
+    params = gp.init_params(0.4, 1.5, 0.05)
+    xs = jnp.linspace(0, 1, 12).reshape(4, 3)
+    stacked = jax.tree.map(lambda *a: jnp.stack(a), *datasets)
+    vm, vv = jax.vmap(lambda d: posterior(params, d, xs))(stacked)
+    vl = jax.vmap(lambda d: lml(params, d))(stacked)
+    for i, d in enumerate(datasets):
+        m, v = posterior(params, d, xs)
+        assert_allclose(vm[i], m, rtol=1e-5, atol=1e-6)
+        assert_allclose(vv[i], v, rtol=1e-5, atol=1e-6)
+        assert_allclose(vl[i], lml(params, d), rtol=1e-5)
+
+
+def test_lml_gradients_match_finite_differences():
+    with jax.enable_x64(True):
+        data = _data(3, 7, n_max=10)
+        params = _params(0.5, 1.3, 0.05)
+        check_grads(lambda p: gp.log_marginal_likelihood(p, data), (params,), order=2, modes=["rev"])
+        # the closed-form gradient used by fit agrees with autodiff
+        g_auto = jax.grad(gp.log_marginal_likelihood)(params, data)
+        g_fast = jax.grad(lambda p: gp._lml_theta(p, data, None, None))(params)
+        for a, b in zip(g_auto, g_fast, strict=True):
+            assert_allclose(b, a, rtol=1e-7, atol=1e-9)
+
+
+def test_tri_inv_both_paths_agree():
+    a = np.random.default_rng(0).normal(size=(9, 9))
+    chol = jnp.linalg.cholesky(jnp.asarray(a @ a.T + 9 * np.eye(9), jnp.float32))
+    ref = np.linalg.inv(np.asarray(chol, np.float64))
+    assert_allclose(gp._tri_inv_substitution(chol), ref, rtol=1e-4, atol=1e-5)
+    assert_allclose(gp._tri_inv_solve(chol), ref, rtol=1e-4, atol=1e-5)
+    assert_allclose(gp.tri_inv(chol), ref, rtol=1e-4, atol=1e-5)
+
+
+def _sklearn_gp(data, ls, sv, nv, optimizer=None):
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+
+    kernel = ConstantKernel(sv, (0.05, 20.0)) * RBF(ls, (0.01, 10.0)) + WhiteKernel(nv, (1e-4, 1.0))
+    m = np.asarray(data.mask)
+    reg = GaussianProcessRegressor(kernel, alpha=1e-12, optimizer=optimizer, normalize_y=False)
+    if optimizer is not None:
+        reg.set_params(n_restarts_optimizer=4, random_state=0)
+    return reg.fit(np.asarray(data.x)[m], np.asarray(data.y)[m])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_matches_sklearn_at_fixed_hyperparameters(seed):
+    ls, sv, nv = 0.4, 1.7, 0.03
+    with jax.enable_x64(True):
+        data = _data(seed, 15, n_max=20)
+        xs = jnp.asarray(np.random.default_rng(seed + 9).uniform(size=(25, 3)))
+        reg = _sklearn_gp(data, ls, sv, nv)
+        params = _params(ls, sv, nv)
+        mean, var = posterior(params, data, xs, jitter=0.0)
+        ref_mean, ref_std = reg.predict(np.asarray(xs), return_std=True)
+        # sklearn's std includes the WhiteKernel (noise) term: latent var + noise
+        assert_allclose(mean, ref_mean, rtol=1e-7, atol=1e-8)
+        assert_allclose(var + nv, ref_std**2, rtol=1e-6, atol=1e-8)
+        ref_lml = reg.log_marginal_likelihood(reg.kernel_.theta)
+        assert_allclose(lml(params, data, jitter=0.0), ref_lml, rtol=1e-8)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_fit_reaches_sklearn_optimum(seed):
+    with jax.enable_x64(True):
+        data = _data(seed, 25, n_max=30)
+        reg = _sklearn_gp(data, 0.5, 1.0, 0.01, optimizer="fmin_l_bfgs_b")
+        ref = reg.log_marginal_likelihood_value_
+        fitted = gp.fit(gp.init_params(dtype=jnp.float64), data, config=gp.FitConfig(num_iters=40))
+        ours = float(lml(fitted, data))
+        assert ours >= ref - 1e-3 * abs(ref) - 1e-3, (ours, ref)
+
+
+def test_fit_guards_degenerate_data_under_vmap():
+    """64 data sets at once, including degenerate ones: every fit is finite and inside its bounds."""
+    rng = np.random.default_rng(0)
+    n_sets, n_max = 64, 20
+    x = rng.uniform(size=(n_sets, n_max, 6)).astype(np.float32)
+    y = np.sin(4 * x[..., 0]) + rng.normal(size=(n_sets, n_max)).astype(np.float32) * 0.1
+    mask = np.ones((n_sets, n_max), bool)
+    y[0] = 0.7  # constant history
+    x[1] = x[1, :1]  # every input identical
+    y[2, 5:] = np.nan
+    mask[2, 5:] = False  # mostly padding (with NaN behind the mask)
+    mask[3, 1:] = False  # a single observation
+    y[4] = rng.normal(size=n_max) * 1e3  # huge scale (not standardised)
+    y[5, ::2] = 1e4 * rng.normal(size=n_max // 2)  # outliers
+    std = (y - np.nanmean(y, 1, keepdims=True)) / (np.nanstd(y, 1, keepdims=True) + 1e-9)
+    std[0] = 0.0
+    std[4] = y[4]  # keep the unscaled one unscaled
+    data = gp.Data(jnp.asarray(x), jnp.asarray(np.where(mask, std, np.nan)), jnp.asarray(mask))
+    p0 = jax.tree.map(lambda a: jnp.broadcast_to(a, (n_sets,)), gp.init_params())
+    fitted = jax.jit(jax.vmap(gp.fit))(p0, data)
+    cfg = gp.FitConfig()
+    bounds = (cfg.lengthscale, cfg.signal_var, cfg.noise_var)
+    for leaf, (lo, hi) in zip(fitted, bounds, strict=True):
+        val = np.exp(np.asarray(leaf))
+        assert np.all(np.isfinite(val))
+        assert np.all((val >= lo * 0.999) & (val <= hi * 1.001))
+    lml = jax.vmap(gp.log_marginal_likelihood)(fitted, data)
+    assert np.all(np.isfinite(np.asarray(lml)))
+    # the fit never makes the likelihood worse than where it started
+    lml0 = jax.vmap(gp.log_marginal_likelihood)(p0, data)
+    ok = np.isfinite(np.asarray(lml0))
+    assert np.all(np.asarray(lml)[ok] >= np.asarray(lml0)[ok] - 1e-3 * np.abs(np.asarray(lml0)[ok]))
+
+
+def test_features_are_applied_to_data_and_queries():
+    """The deep-kernel path: the same GP with a feature map equals the GP on mapped inputs."""
+    with jax.enable_x64(True):
+        data = _data(5, 10)
+        params = _params(0.3, 1.0, 0.01)
+
+        def phi(x):
+            return jnp.sum(x, axis=1, keepdims=True) ** 2
+
+        xs = jnp.asarray(np.random.default_rng(1).uniform(size=(6, 3)))
+        m1, v1 = posterior(params, data, xs, features=phi)
+        mapped = data._replace(x=phi(data.x))
+        m2, v2 = posterior(params, mapped, phi(xs))
+        assert_allclose(m1, m2)
+        assert_allclose(v1, v2)
+
+
+def test_rbf_rejects_batched_points():
+    with pytest.raises(ValueError, match="single points"):
+        gp.rbf(gp.init_params(), jnp.ones((2, 3)), jnp.ones(3))
