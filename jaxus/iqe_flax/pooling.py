@@ -46,6 +46,7 @@ class SpatialSoP(nn.Module):
     channels: int = 128
     grid: int = 8
     dtype: str = "float32"
+    bn_momentum: float = 0.9
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
@@ -53,14 +54,16 @@ class SpatialSoP(nn.Module):
         b, h, w, _ = x.shape
         g, m = self.grid, self.grid * self.grid
         z = nn.Conv(self.channels, (1, 1), use_bias=False, dtype=dt, name="reduce")(x)
-        z = nn.BatchNorm(use_running_average=not train, dtype=dt, name="reduce_bn")(z)
+        z = nn.BatchNorm(use_running_average=not train, momentum=self.bn_momentum, dtype=dt,
+                         name="reduce_bn")(z)
         z = nn.relu(z)
         z = jnp.einsum(
             "ih,jw,bhwc->bijc", adaptive_avg_pool_matrix(h, g), adaptive_avg_pool_matrix(w, g),
             z.astype(jnp.float32),
         ).reshape(b, m, self.channels)
         cov = jax.vmap(covariance)(z)  # (B, M, M)
-        cov = nn.BatchNorm(use_running_average=not train, axis=1, name="cov_bn")(cov)
+        cov = nn.BatchNorm(use_running_average=not train, axis=1, momentum=self.bn_momentum,
+                           name="cov_bn")(cov)
         # Row-wise conv: row i of Cov is convolved with its own 4 kernels of size 1×M (groups=M).
         kern = self.param("row_kernel", nn.initializers.lecun_normal(), (m, 4, m))
         bias = self.param("row_bias", nn.initializers.zeros, (m, 4))
@@ -91,11 +94,13 @@ class BilinearPool(nn.Module):
 
     channels: int | None = None
     dtype: str = "float32"
+    bn_momentum: float = 0.9
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
         if self.channels is not None:
             x = nn.Conv(self.channels, (1, 1), use_bias=False, dtype=jnp.dtype(self.dtype))(x)
-            x = nn.BatchNorm(use_running_average=not train, dtype=jnp.dtype(self.dtype))(x)
+            x = nn.BatchNorm(use_running_average=not train, momentum=self.bn_momentum,
+                             dtype=jnp.dtype(self.dtype))(x)
             x = nn.relu(x)
         return jax.vmap(bilinear_pool)(x)

@@ -41,6 +41,8 @@ class ClassifierConfig:
       bilinear_channels: optional 1×1 reduction before bilinear pooling (None: all channels).
       num_classes: 5 quality grades.
       dtype: compute dtype ("float32" or "bfloat16"); parameters stay float32.
+      bn_momentum: running-average momentum of BatchNorm, 0.9 = PyTorch's default 0.1 (USQNet
+        is PyTorch).
       input: how images are resized/normalised (see ``InputConfig``).
     """
 
@@ -52,6 +54,7 @@ class ClassifierConfig:
     bilinear_channels: int | None = None
     num_classes: int = NUM_CLASSES
     dtype: str = "float32"
+    bn_momentum: float = 0.9
     input: InputConfig = dataclasses.field(default_factory=InputConfig)
 
     def __post_init__(self):
@@ -68,11 +71,13 @@ class Bottleneck(nn.Module):
     width: int
     stride: int = 1
     dtype: str = "float32"
+    bn_momentum: float = 0.9
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
         dt = jnp.dtype(self.dtype)
-        bn = lambda **kw: nn.BatchNorm(use_running_average=not train, dtype=dt, **kw)  # noqa: E731
+        bn = lambda **kw: nn.BatchNorm(use_running_average=not train, momentum=self.bn_momentum,  # noqa: E731
+                                     dtype=dt, **kw)
         y = nn.Conv(self.width, (1, 1), use_bias=False, dtype=dt)(x)
         y = nn.relu(bn()(y))
         y = nn.Conv(self.width, (3, 3), (self.stride, self.stride), padding=1, use_bias=False,
@@ -93,18 +98,21 @@ class ResNet(nn.Module):
     stage_sizes: tuple[int, ...] = (3, 4, 6, 3)
     width: int = 64
     dtype: str = "float32"
+    bn_momentum: float = 0.9
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
         dt = jnp.dtype(self.dtype)
         x = x.astype(dt)
         x = nn.Conv(self.width, (7, 7), (2, 2), padding=3, use_bias=False, dtype=dt, name="stem")(x)
-        x = nn.BatchNorm(use_running_average=not train, dtype=dt, name="stem_bn")(x)
+        x = nn.BatchNorm(use_running_average=not train, momentum=self.bn_momentum, dtype=dt,
+                         name="stem_bn")(x)
         x = nn.max_pool(nn.relu(x), (3, 3), (2, 2), padding=((1, 1), (1, 1)))
         for i, n in enumerate(self.stage_sizes):
             for j in range(n):
                 stride = 2 if (i > 0 and j == 0) else 1
-                x = Bottleneck(self.width * 2**i, stride, self.dtype, name=f"s{i}b{j}")(x, train)
+                x = Bottleneck(self.width * 2**i, stride, self.dtype, self.bn_momentum,
+                               name=f"s{i}b{j}")(x, train)
         return x
 
 
@@ -116,12 +124,13 @@ class Classifier(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
         c = self.config
-        f = ResNet(c.stage_sizes, c.width, c.dtype, name="backbone")(x, train)
+        f = ResNet(c.stage_sizes, c.width, c.dtype, c.bn_momentum, name="backbone")(x, train)
         if c.pooling == "ssop":
-            f = SpatialSoP(c.ssop_channels, c.ssop_grid, c.dtype, name="ssop")(f, train)
+            ssop = SpatialSoP(c.ssop_channels, c.ssop_grid, c.dtype, c.bn_momentum, name="ssop")
+            f = ssop(f, train)
             f = f.astype(jnp.float32).mean(axis=(1, 2))
         elif c.pooling == "bilinear":
-            f = BilinearPool(c.bilinear_channels, c.dtype, name="bilinear")(f, train)
+            f = BilinearPool(c.bilinear_channels, c.dtype, c.bn_momentum, name="bilinear")(f, train)
         else:
             f = f.astype(jnp.float32).mean(axis=(1, 2))
         return nn.Dense(c.num_classes, name="head")(f).astype(jnp.float32)

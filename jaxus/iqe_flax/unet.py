@@ -28,6 +28,7 @@ class UNetConfig:
       width: filters at the first level (64 in the original U-Net; the paper does not say).
       depth: number of 2×2 down-samplings (4 in the original U-Net).
       dtype: compute dtype ("float32" | "bfloat16").
+      bn_momentum: BatchNorm running-average momentum (0.9 = PyTorch's 0.1).
       area_ref: reference foreground fraction for q_s = clip(mean(mask) / area_ref, 0, 1); set by
         ``train-iqe`` to the 95th percentile of the training masks' non-empty foreground fractions.
       input: resize/normalisation of the input.
@@ -36,6 +37,7 @@ class UNetConfig:
     width: int = 64
     depth: int = 4
     dtype: str = "float32"
+    bn_momentum: float = 0.9
     area_ref: float = 1.0
     input: InputConfig = dataclasses.field(default_factory=InputConfig)
 
@@ -49,13 +51,15 @@ class DoubleConv(nn.Module):
 
     features: int
     dtype: str = "float32"
+    bn_momentum: float = 0.9
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
         dt = jnp.dtype(self.dtype)
         for _ in range(2):
             x = nn.Conv(self.features, (3, 3), padding=1, use_bias=False, dtype=dt)(x)
-            x = nn.relu(nn.BatchNorm(use_running_average=not train, dtype=dt)(x))
+            x = nn.relu(nn.BatchNorm(use_running_average=not train, momentum=self.bn_momentum,
+                                        dtype=dt)(x))
         return x
 
 
@@ -73,13 +77,13 @@ class UNet(nn.Module):
         x = x.astype(jnp.dtype(c.dtype))
         skips = []
         for i in range(c.depth):
-            x = DoubleConv(c.width * 2**i, c.dtype, name=f"down{i}")(x, train)
+            x = DoubleConv(c.width * 2**i, c.dtype, c.bn_momentum, name=f"down{i}")(x, train)
             skips.append(x)
             x = nn.max_pool(x, (2, 2), (2, 2))
-        x = DoubleConv(c.width * 2**c.depth, c.dtype, name="bottom")(x, train)
+        x = DoubleConv(c.width * 2**c.depth, c.dtype, c.bn_momentum, name="bottom")(x, train)
         for i in reversed(range(c.depth)):
             x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)  # 2×2 nearest up-sampling
             x = jnp.concatenate([x, skips[i]], axis=-1)
-            x = DoubleConv(c.width * 2**i, c.dtype, name=f"up{i}")(x, train)
+            x = DoubleConv(c.width * 2**i, c.dtype, c.bn_momentum, name=f"up{i}")(x, train)
         logits = nn.Conv(1, (1, 1), dtype=jnp.dtype(c.dtype), name="out")(x)
         return logits[..., 0].astype(jnp.float32)

@@ -1,0 +1,238 @@
+"""k-fold cross-validation of the IQEs and the paper's Tables I and II (Markdown + CSV).
+
+Folds: stratified shuffle splits by grade (test share 0.1, 10 folds; the authors' USQNet code).
+Each fold trains every configuration from scratch on the fold's training part and evaluates on its
+test part; the tables give mean ± SD (sample SD, ddof = 1) over folds, in percent.
+
+Table I (classifiers, "ssop" = RN50+SSoP vs "bilinear" = RN50+BP), per grade 1..5:
+precision = TP/(TP+FP), recall = TP/(TP+FN), accuracy = one-vs-rest (TP+TN)/N; the "Avg." row has
+the macro-averaged precision and recall and the overall accuracy (fraction correctly classified).
+(The paper's per-class "accuracy" is numerically (P+R)/2 in every row; it does not define it.)
+
+Table II (U-Net, "dc" = trained with L_DC vs "djb" = L_DJB), mask = probability > 0.5:
+P, R and F1 from the pixel counts pooled over the fold's test images; Dice and IoU per image,
+(2|A∩B| + 1)/(|A| + |B| + 1) and (|A∩B| + 1)/(|A∪B| + 1), averaged over the test images.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from jaxus.iqe_flax.estimator import build_model, default_config
+from jaxus.iqe_flax.train import default_train_config, fit, predict
+
+__all__ = [
+    "CV_CONFIGS",
+    "stratified_shuffle_splits",
+    "classification_metrics",
+    "segmentation_metrics",
+    "run_cv",
+    "summarise",
+    "table1",
+    "table2",
+    "write_tables",
+]
+
+# name -> (estimator kind, training loss)
+CV_CONFIGS = {
+    "bilinear": ("classifier-bilinear", "ce"),
+    "ssop": ("classifier-ssop", "ce"),
+    "dc": ("unet", "dc"),
+    "djb": ("unet", "djb"),
+}
+
+
+def stratified_shuffle_splits(labels: np.ndarray, n_splits: int = 10, test_size: float = 0.1,
+                              seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``n_splits`` independent (train_idx, test_idx) splits, each class split in proportion.
+
+    Per class c with n_c members, round(test_size · n_c) (at least 1 when n_c > 1) go to test.
+    """
+    labels = np.asarray(labels)
+    rng = np.random.default_rng(seed)
+    splits = []
+    for _ in range(n_splits):
+        test = []
+        for c in np.unique(labels):
+            idx = np.flatnonzero(labels == c)
+            k = int(round(test_size * len(idx)))
+            k = max(k, 1) if len(idx) > 1 else 0
+            test.append(rng.permutation(idx)[:k])
+        test = np.sort(np.concatenate(test))
+        train = np.setdiff1d(np.arange(len(labels)), test)
+        splits.append((train, test))
+    return splits
+
+
+def classification_metrics(y_true: np.ndarray, y_pred: np.ndarray, k: int = 5) -> dict:
+    """Per-class precision/recall/one-vs-rest accuracy (classes 1..k) and the averages.
+
+    Returns ``{"1": {"precision", "recall", "accuracy"}, ..., "avg": {...}}`` in [0, 1]; a class
+    never predicted has precision 0 (and never present: recall 0).
+    """
+    y_true, y_pred = np.asarray(y_true), np.asarray(y_pred)
+    out = {}
+    for c in range(1, k + 1):
+        tp = np.sum((y_pred == c) & (y_true == c))
+        fp = np.sum((y_pred == c) & (y_true != c))
+        fn = np.sum((y_pred != c) & (y_true == c))
+        out[str(c)] = {
+            "precision": float(tp / (tp + fp)) if tp + fp else 0.0,
+            "recall": float(tp / (tp + fn)) if tp + fn else 0.0,
+            "accuracy": float(np.mean((y_pred == c) == (y_true == c))),
+        }
+    out["avg"] = {
+        "precision": float(np.mean([out[str(c)]["precision"] for c in range(1, k + 1)])),
+        "recall": float(np.mean([out[str(c)]["recall"] for c in range(1, k + 1)])),
+        "accuracy": float(np.mean(y_pred == y_true)),
+    }
+    return out
+
+
+def segmentation_metrics(masks: np.ndarray, prob: np.ndarray, threshold: float = 0.5) -> dict:
+    """P, R, F1 (pooled pixels) and per-image-mean Dice and IoU of ``prob > threshold``.
+
+    Args:
+      masks: (n, H, W) {0, 1} ground truth; prob: (n, H, W) predicted probabilities.
+    """
+    t = np.asarray(masks) > 0
+    p = np.asarray(prob) > threshold
+    tp, fp, fn = np.sum(p & t), np.sum(p & ~t), np.sum(~p & t)
+    prec = tp / (tp + fp) if tp + fp else 0.0
+    rec = tp / (tp + fn) if tp + fn else 0.0
+    f1 = 2 * prec * rec / (prec + rec) if prec + rec else 0.0
+    inter = np.sum(p & t, axis=(1, 2))
+    st, sp = np.sum(t, axis=(1, 2)), np.sum(p, axis=(1, 2))
+    dice = (2 * inter + 1.0) / (st + sp + 1.0)
+    iou = (inter + 1.0) / (st + sp - inter + 1.0)
+    return {"P": float(prec), "R": float(rec), "F1": float(f1), "DC": float(dice.mean()),
+            "IoU": float(iou.mean())}
+
+
+def run_cv(arrays, folds: int = 10, configs=tuple(CV_CONFIGS), model_overrides=None,
+           train_overrides=None, test_size: float = 0.1, seed: int = 0,
+           progress: bool = True, log=print) -> dict:
+    """Cross-validate ``configs`` on ``arrays`` (:class:`jaxus.iqe_flax.data.Arrays`).
+
+    Args:
+      model_overrides: dict passed to :func:`default_config` for every model (e.g. tiny nets).
+      train_overrides: dict passed to :func:`default_train_config` (e.g. ``epochs``).
+    Returns:
+      ``{"folds": {name: [metrics per fold]}, "seconds": {name: [s per fold]}, "config": ...}``.
+    """
+    model_overrides = dict(model_overrides or {})
+    train_overrides = dict(train_overrides or {})
+    size = arrays.images.shape[1]
+    splits = stratified_shuffle_splits(arrays.grades, folds, test_size, seed)
+    res = {"folds": {n: [] for n in configs}, "seconds": {n: [] for n in configs}}
+    for f, (tr, te) in enumerate(splits):
+        for name in configs:
+            kind, loss = CV_CONFIGS[name]
+            mo = dict(model_overrides)
+            if kind == "unet":
+                mo = {k: v for k, v in mo.items() if k in ("dtype", "input", "bn_momentum")}
+                mo.update(model_overrides.get("unet", {}))
+            else:
+                mo.pop("unet", None)
+            model = build_model(kind, default_config(kind, **mo))
+            tcfg = default_train_config(kind, **{**train_overrides, "loss": loss,
+                                                 "seed": seed + f})
+            t0 = time.perf_counter()
+            if kind == "unet":
+                if arrays.masks is None:
+                    raise ValueError("segmentation CV needs masks in the dataset")
+                v, _ = fit(model, arrays.images[tr], arrays.masks[tr], tcfg, progress=progress,
+                           desc=f"fold {f + 1}/{folds} {name}")
+                prob = jax.nn.sigmoid(predict(model, v, arrays.images[te]))
+                m = segmentation_metrics(arrays.masks[te], np.asarray(prob))
+            else:
+                v, _ = fit(model, arrays.images[tr], arrays.grades[tr], tcfg, progress=progress,
+                           desc=f"fold {f + 1}/{folds} {name}")
+                pred = predict(model, v, arrays.images[te]).argmax(axis=1) + 1
+                m = classification_metrics(arrays.grades[te], pred)
+            dt = time.perf_counter() - t0
+            res["folds"][name].append(m)
+            res["seconds"][name].append(dt)
+            log(f"fold {f + 1}/{folds} {name}: {json.dumps(m.get('avg', m))} ({dt:.1f} s)")
+    res["config"] = {"folds": folds, "test_size": test_size, "seed": seed, "image_size": size,
+                     "n_images": len(arrays), "model_overrides": _jsonable(model_overrides),
+                     "train_overrides": train_overrides}
+    return res
+
+
+def _jsonable(d):
+    return json.loads(json.dumps(d, default=lambda o: dataclasses.asdict(o)))
+
+
+def summarise(values) -> tuple[float, float]:
+    """(mean, SD) in percent of fractions ``values``; SD with ddof = 1 (0 for a single fold)."""
+    v = 100.0 * np.asarray(values, np.float64)
+    return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0
+
+
+def _fmt(ms):
+    return f"{ms[0]:.1f} ± {ms[1]:.1f}"
+
+
+def table1(res: dict) -> tuple[str, list[list]]:
+    """Table I as (Markdown, CSV rows [method, score, metric, mean, sd])."""
+    methods = [(n, lbl) for n, lbl in (("bilinear", "RN50+BP"), ("ssop", "RN50+SSoP"))
+               if res["folds"].get(n)]
+    metrics = ("precision", "recall", "accuracy")
+    head = "| Score | " + " | ".join(f"{lbl} {m}" for _, lbl in methods for m in metrics) + " |"
+    lines = [head, "|" + "---|" * (1 + len(methods) * len(metrics))]
+    rows = []
+    for row in ("1", "2", "3", "4", "5", "avg"):
+        cells = []
+        for n, lbl in methods:
+            for m in metrics:
+                ms = summarise([fold[row][m] for fold in res["folds"][n]])
+                cells.append(_fmt(ms))
+                rows.append([lbl, row, m, *ms])
+        lines.append(f"| {'Avg.' if row == 'avg' else row} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n", rows
+
+
+def table2(res: dict) -> tuple[str, list[list]]:
+    """Table II as (Markdown, CSV rows [loss, metric, mean, sd])."""
+    metrics = ("P", "R", "F1", "DC", "IoU")
+    lines = ["| Loss | " + " | ".join(metrics) + " |", "|" + "---|" * (1 + len(metrics))]
+    rows = []
+    for n, lbl in (("dc", "L_DC"), ("djb", "L_DJB")):
+        if not res["folds"].get(n):
+            continue
+        cells = []
+        for m in metrics:
+            ms = summarise([fold[m] for fold in res["folds"][n]])
+            cells.append(_fmt(ms))
+            rows.append([lbl, m, *ms])
+        lines.append(f"| {lbl} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n", rows
+
+
+def write_tables(res: dict, out_dir) -> dict[str, Path]:
+    """Write table1/table2 ``.md`` and ``.csv``, ``folds.json`` (all per-fold numbers + config)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {}
+    for name, fn, header in (("table1", table1, ["method", "score", "metric", "mean", "sd"]),
+                             ("table2", table2, ["loss", "metric", "mean", "sd"])):
+        md, rows = fn(res)
+        if not rows:
+            continue
+        (out / f"{name}.md").write_text(md)
+        with open(out / f"{name}.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(header)
+            w.writerows(rows)
+        paths[name] = out / f"{name}.md"
+    (out / "folds.json").write_text(json.dumps(res, indent=1))
+    paths["folds"] = out / "folds.json"
+    return paths
