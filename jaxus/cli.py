@@ -12,6 +12,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="jaxus", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     _add_demo(sub)
+    _add_iqe(sub)
     return parser
 
 
@@ -22,6 +23,13 @@ def _add_demo(sub) -> None:
     p.add_argument("--kernel", choices=["rbf", "deep"], default="rbf")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_run_demo)
+
+
+def _add_iqe(sub) -> None:
+    """train-iqe, eval-iqe, score, pack-iqe-data (image-quality estimators; issue 5)."""
+    from jaxus.iqe_flax.commands import add_subcommands
+
+    add_subcommands(sub)
 
 
 def _run_demo(args) -> int:

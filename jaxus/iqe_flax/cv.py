@@ -118,12 +118,14 @@ def segmentation_metrics(masks: np.ndarray, prob: np.ndarray, threshold: float =
 
 def run_cv(arrays, folds: int = 10, configs=tuple(CV_CONFIGS), model_overrides=None,
            train_overrides=None, test_size: float = 0.1, seed: int = 0,
-           progress: bool = True, log=print) -> dict:
+           progress: bool = True, log=print, on_fold=None) -> dict:
     """Cross-validate ``configs`` on ``arrays`` (:class:`jaxus.iqe_flax.data.Arrays`).
 
     Args:
       model_overrides: dict passed to :func:`default_config` for every model (e.g. tiny nets).
       train_overrides: dict passed to :func:`default_train_config` (e.g. ``epochs``).
+      on_fold: called as ``on_fold(res)`` after every fold with the results so far (e.g. to write
+        the tables incrementally, so a run cut short still leaves its finished folds).
     Returns:
       ``{"folds": {name: [metrics per fold]}, "seconds": {name: [s per fold]}, "config": ...}``.
     """
@@ -132,6 +134,9 @@ def run_cv(arrays, folds: int = 10, configs=tuple(CV_CONFIGS), model_overrides=N
     size = arrays.images.shape[1]
     splits = stratified_shuffle_splits(arrays.grades, folds, test_size, seed)
     res = {"folds": {n: [] for n in configs}, "seconds": {n: [] for n in configs}}
+    res["config"] = {"folds": folds, "test_size": test_size, "seed": seed, "image_size": size,
+                     "n_images": len(arrays), "model_overrides": _jsonable(model_overrides),
+                     "train_overrides": train_overrides, "folds_done": 0}
     for f, (tr, te) in enumerate(splits):
         for name in configs:
             kind, loss = CV_CONFIGS[name]
@@ -161,9 +166,9 @@ def run_cv(arrays, folds: int = 10, configs=tuple(CV_CONFIGS), model_overrides=N
             res["folds"][name].append(m)
             res["seconds"][name].append(dt)
             log(f"fold {f + 1}/{folds} {name}: {json.dumps(m.get('avg', m))} ({dt:.1f} s)")
-    res["config"] = {"folds": folds, "test_size": test_size, "seed": seed, "image_size": size,
-                     "n_images": len(arrays), "model_overrides": _jsonable(model_overrides),
-                     "train_overrides": train_overrides}
+        res["config"]["folds_done"] = f + 1
+        if on_fold is not None:
+            on_fold(res)
     return res
 
 

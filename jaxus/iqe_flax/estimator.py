@@ -12,6 +12,7 @@ An estimator on disk is a directory with
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 from pathlib import Path
@@ -67,9 +68,14 @@ def build_model(kind: str, config=None):
 
 def init_variables(model, key: jax.Array) -> dict:
     """Initial ``{"params", "batch_stats"}`` for a (1, S, S, C) input of ``model.config.input``."""
+    return dict(_init_fn(model)(key))
+
+
+@functools.lru_cache(maxsize=16)
+def _init_fn(model):
     c = model.config.input
     x = jnp.zeros((1, c.size, c.size, c.channels), jnp.float32)
-    return dict(jax.jit(lambda k: model.init(k, x, train=False))(key))
+    return jax.jit(lambda k: model.init(k, x, train=False))
 
 
 def save_estimator(path, kind: str, config, variables, **extra) -> Path:

@@ -16,6 +16,7 @@ epoch's order depends only on (seed, epoch) and the flip key on (seed, step).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -130,11 +131,20 @@ def _inputs(model, images_u8: jax.Array) -> jax.Array:
     return preprocess_batch(images_u8.astype(jnp.float32) / 255.0, model.config.input)
 
 
-def make_train_step(model, tx, cfg: TrainConfig, segmentation: bool):
+def make_train_step(model, cfg: TrainConfig, steps_per_epoch: int, segmentation: bool):
     """Jitted ``(state, images_u8 (B,S,S), targets, key) -> (state, loss)``.
 
-    targets: (B,) class indices 0..4 (classifier) or (B, S, S) {0,1} masks (U-Net).
+    targets: (B,) class indices 0..4 (classifier) or (B, S, S) {0,1} masks (U-Net). Cached on
+    (model, cfg without seed/epochs, steps_per_epoch, segmentation), so folds and resumes with the
+    same shapes reuse one compiled step.
     """
+    return _train_step(model, dataclasses.replace(cfg, seed=0, epochs=0), steps_per_epoch,
+                       segmentation)
+
+
+@functools.lru_cache(maxsize=16)
+def _train_step(model, cfg: TrainConfig, steps_per_epoch: int, segmentation: bool):
+    tx = make_optimizer(cfg, steps_per_epoch)
 
     def step(state: TrainState, images, targets, key):
         images = images.astype(jnp.float32)
@@ -214,7 +224,7 @@ def fit(model, images: np.ndarray, targets: np.ndarray, cfg: TrainConfig, *,
         if restored is not None:
             state, prog = restored
             start, history = prog["epoch"], prog["history"]
-    step_fn = make_train_step(model, tx, cfg, segmentation)
+    step_fn = make_train_step(model, cfg, steps, segmentation)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -242,7 +252,7 @@ def fit(model, images: np.ndarray, targets: np.ndarray, cfg: TrainConfig, *,
 
 def predict(model, variables, images: np.ndarray, batch_size: int = 64) -> np.ndarray:
     """Inference over (n, S, S) uint8 images in fixed-size batches -> logits (n, 5) or (n, S, S)."""
-    fn = jax.jit(lambda v, x: model.apply(v, _inputs(model, x), train=False))
+    fn = _predict_fn(model)
     n = len(images)
     out = []
     for i in range(0, n, batch_size):
@@ -252,6 +262,11 @@ def predict(model, variables, images: np.ndarray, batch_size: int = 64) -> np.nd
             x = np.concatenate([x, np.zeros((pad, *x.shape[1:]), x.dtype)])
         out.append(np.asarray(fn(variables, jnp.asarray(x)))[:batch_size - pad])
     return np.concatenate(out)
+
+
+@functools.lru_cache(maxsize=16)
+def _predict_fn(model):
+    return jax.jit(lambda v, x: model.apply(v, _inputs(model, x), train=False))
 
 
 def reference_area(masks: np.ndarray, q: float = 95.0) -> float:

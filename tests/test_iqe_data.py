@@ -1,0 +1,193 @@
+"""IQE disk I/O, training (overfit, resume) and cross-validation on tiny synthetic datasets."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from jaxus.iqe_flax import InputConfig, build_model, cv, data, default_config, train
+
+cv2 = pytest.importorskip("cv2")
+
+INP = InputConfig(size=32, channels=1, mean=(0.5,), std=(0.25,))
+TINY_CLS = dict(stage_sizes=(1,), width=4, ssop_channels=4, ssop_grid=2, input=INP)
+TINY_UNET = dict(width=4, depth=2, input=INP)
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory):
+    return data.write_synthetic(tmp_path_factory.mktemp("ds"), n_per_class=4, size=32, seed=0)
+
+
+def test_manifest_dataset_loads(ds):
+    a = data.load(ds, size=32)
+    assert a.images.shape == (20, 32, 32) and a.images.dtype == np.uint8
+    assert a.masks.shape == (20, 32, 32) and set(np.unique(a.masks)) <= {0, 1}
+    assert sorted(np.bincount(a.grades)[1:]) == [4] * 5
+    assert a.masks[a.grades == 1].sum() == 0 and a.masks[a.grades == 5].sum() > 0
+    assert set(a.split) == {"train", "val"}
+
+
+def test_png_round_trip_and_polygon_equals_png_mask(ds):
+    recs = data.scan(ds)
+    for r in recs:
+        written = cv2.imread(str(r.image), cv2.IMREAD_GRAYSCALE)
+        np.testing.assert_array_equal(data.read_image(r.image, 32, require_size=True), written)
+        from_png = data.read_mask(r.mask, (32, 32))
+        from_json = data.read_mask(r.polygon, (32, 32))
+        np.testing.assert_array_equal(from_json, from_png)
+    only_poly = [data.Record(r.id, r.image, r.grade, None, r.polygon) for r in recs]
+    np.testing.assert_array_equal(data.load(only_poly, 32).masks, data.load(ds, 32).masks)
+
+
+def test_bare_class_folders_and_resize(tmp_path):
+    root = data.write_synthetic(tmp_path / "bare", n_per_class=2, size=40, manifest=False)
+    a = data.load(root, size=32)
+    assert a.images.shape == (10, 32, 32) and a.masks.shape == (10, 32, 32)
+    assert list(a.grades) == [1, 1, 2, 2, 3, 3, 4, 4, 5, 5]
+    with pytest.raises(data.DatasetError, match=r"\.png: image is 40x40, expected 32x32"):
+        data.load(root, size=32, require_size=True)
+
+
+def test_npz_pack_round_trip(ds, tmp_path):
+    out = data.pack(ds, tmp_path / "p.npz", size=32)
+    a, b = data.load(ds, 32), data.load(out, 32)
+    np.testing.assert_array_equal(a.images, b.images)
+    np.testing.assert_array_equal(a.masks, b.masks)
+    np.testing.assert_array_equal(a.grades, b.grades)
+
+
+def test_bad_files_name_the_file(tmp_path):
+    root = data.write_synthetic(tmp_path / "bad", n_per_class=1, size=32)
+    recs = data.scan(root)
+    broken = recs[2].image
+    broken.write_bytes(b"not a png at all")
+    with pytest.raises(data.DatasetError, match=f"{broken}: unreadable image"):
+        data.load(root, 32)
+    with pytest.raises(data.DatasetError, match="missing.png: image file not found"):
+        data.read_image(tmp_path / "missing.png")
+    small = tmp_path / "small.png"
+    cv2.imwrite(str(small), np.zeros((16, 16), np.uint8))
+    with pytest.raises(data.DatasetError, match="small.png: mask is 16x16 but its image is 32x32"):
+        data.read_mask(small, (32, 32))
+    poly = recs[3].polygon
+    d = json.loads(poly.read_text())
+    d["width"] = 64
+    poly.write_text(json.dumps(d))
+    with pytest.raises(data.DatasetError, match=f"{poly}: polygon canvas 64x32"):
+        data.read_mask(poly, (32, 32))
+    poly.write_text("{")
+    with pytest.raises(data.DatasetError, match=f"{poly}: invalid polygon JSON"):
+        data.read_mask(poly, (32, 32))
+    (root / "manifest.csv").write_text("id,grade,image\nx,7,images/1/x.png\n")
+    with pytest.raises(data.DatasetError, match="manifest.csv:2: grade 7"):
+        data.scan(root)
+
+
+def test_epoch_indices_balanced_and_deterministic():
+    labels = np.array([0] * 30 + [1] * 6 + [2] * 4)
+    cfg = train.TrainConfig(batch_size=8, seed=3)
+    a, b = train.epoch_indices(labels, cfg, 0), train.epoch_indices(labels, cfg, 0)
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == (5, 8)
+    assert not np.array_equal(a, train.epoch_indices(labels, cfg, 1))
+    many = np.concatenate([train.epoch_indices(labels, cfg, e).ravel() for e in range(100)])
+    frac = np.bincount(labels[many], minlength=3) / len(many)
+    np.testing.assert_allclose(frac, 1 / 3, atol=0.03)
+    plain = train.epoch_indices(labels, train.TrainConfig(batch_size=8, balanced=False), 0)
+    assert set(plain.ravel()) == set(range(40))
+
+
+def test_tiny_classifier_overfits(ds):
+    a = data.load(ds, 32)
+    m = build_model("classifier-ssop", default_config("classifier-ssop", **TINY_CLS))
+    cfg = train.TrainConfig(epochs=40, batch_size=20, optimizer="adam", lr=0.02, weight_decay=0.0,
+                            flip=False)
+    v, hist = train.fit(m, a.images, a.grades, cfg, progress=False)
+    assert hist["loss"][-1] < 0.6 * hist["loss"][0]
+    pred = train.predict(m, v, a.images, 20).argmax(1) + 1
+    assert np.mean(pred == a.grades) >= 0.6  # chance is 0.2
+
+
+def test_tiny_unet_overfits(ds):
+    a = data.load(ds, 32)
+    m = build_model("unet", default_config("unet", **TINY_UNET))
+    cfg = train.default_train_config("unet", epochs=40, batch_size=20, lr=0.02)
+    v, hist = train.fit(m, a.images, a.masks, cfg, progress=False)
+    assert hist["loss"][-1] < 0.6 * hist["loss"][0]
+    prob = 1 / (1 + np.exp(-train.predict(m, v, a.images, 20)))
+    assert cv.segmentation_metrics(a.masks, prob)["DC"] > 0.5
+
+
+def test_resume_gives_the_same_numbers(ds, tmp_path):
+    a = data.load(ds, 32)
+    m = build_model("classifier-bilinear", default_config(
+        "classifier-bilinear", stage_sizes=(1,), width=4, bilinear_channels=4, input=INP))
+    cfg3 = train.TrainConfig(epochs=3, batch_size=8)
+    v_straight, h_straight = train.fit(m, a.images, a.grades, cfg3, progress=False)
+    train.fit(m, a.images, a.grades, train.TrainConfig(epochs=2, batch_size=8),
+              ckpt_dir=tmp_path / "ck", progress=False)
+    assert json.loads((tmp_path / "ck" / "progress.json").read_text())["epoch"] == 2
+    v_resumed, h_resumed = train.fit(m, a.images, a.grades, cfg3, ckpt_dir=tmp_path / "ck",
+                                     progress=False)
+    np.testing.assert_allclose(h_resumed["loss"], h_straight["loss"], rtol=1e-5)
+    for x, y in zip(np.concatenate([np.ravel(t) for t in _leaves(v_resumed)]),
+                    np.concatenate([np.ravel(t) for t in _leaves(v_straight)]), strict=True):
+        assert abs(x - y) <= 1e-5 + 1e-4 * abs(y)
+
+
+def _leaves(tree):
+    import jax
+
+    return [np.asarray(x) for x in jax.tree.leaves(tree)]
+
+
+def test_stratified_splits():
+    labels = np.repeat(np.arange(1, 6), 20)
+    splits = cv.stratified_shuffle_splits(labels, 10, 0.1, seed=0)
+    assert len(splits) == 10
+    for tr, te in splits:
+        assert len(te) == 10 and np.all(np.bincount(labels[te])[1:] == 2)
+        assert not set(tr) & set(te) and len(tr) + len(te) == 100
+    assert not np.array_equal(splits[0][1], splits[1][1])
+
+
+def test_classification_metrics_match_sklearn():
+    metrics = pytest.importorskip("sklearn.metrics")
+    rng = np.random.default_rng(0)
+    t = rng.integers(1, 6, 200)
+    p = np.where(rng.uniform(size=200) < 0.7, t, rng.integers(1, 6, 200))
+    m = cv.classification_metrics(t, p)
+    np.testing.assert_allclose([m[str(c)]["precision"] for c in range(1, 6)],
+                               metrics.precision_score(t, p, average=None))
+    np.testing.assert_allclose([m[str(c)]["recall"] for c in range(1, 6)],
+                               metrics.recall_score(t, p, average=None))
+    assert m["avg"]["accuracy"] == pytest.approx(metrics.accuracy_score(t, p))
+    assert m["3"]["accuracy"] == pytest.approx(np.mean((t == 3) == (p == 3)))
+
+
+def test_segmentation_metrics_reference():
+    t = np.zeros((2, 4, 4), np.uint8)
+    t[0, :2] = 1  # 8 px
+    p = np.zeros((2, 4, 4))
+    p[0, :1] = 0.9  # 4 px, all inside
+    m = cv.segmentation_metrics(t, p)
+    assert m["P"] == 1.0 and m["R"] == 0.5 and m["F1"] == pytest.approx(2 / 3)
+    assert m["DC"] == pytest.approx(((2 * 4 + 1) / (8 + 4 + 1) + 1.0) / 2)
+    assert m["IoU"] == pytest.approx(((4 + 1) / (8 + 1) + 1.0) / 2)
+
+
+def test_cross_validation_writes_tables(ds, tmp_path):
+    a = data.load(ds, 32)
+    res = cv.run_cv(a, folds=2, configs=("ssop", "djb"), model_overrides=dict(
+        TINY_CLS, unet=dict(width=4, depth=2)), train_overrides=dict(epochs=1, batch_size=8),
+        progress=False, log=lambda *_: None)
+    paths = cv.write_tables(res, tmp_path / "cv")
+    md1 = paths["table1"].read_text()
+    assert "RN50+SSoP precision" in md1 and "| Avg. |" in md1 and "RN50+BP" not in md1
+    assert "| L_DJB |" in (tmp_path / "cv" / "table2.md").read_text()
+    rows = (tmp_path / "cv" / "table1.csv").read_text().splitlines()
+    assert rows[0] == "method,score,metric,mean,sd" and len(rows) == 1 + 6 * 3
+    assert len(res["folds"]["ssop"]) == 2
