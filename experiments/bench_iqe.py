@@ -41,7 +41,7 @@ def bench_one(kind: str, dtype: str, batch: int, size: int, iters: int, warmup: 
               unet_width: int = 64) -> dict:
     """Compile time and steady-state images/s of one estimator at one dtype."""
     model = _model(kind, dtype, size, unet_width)
-    variables = init_variables(model, jax.random.key(0))
+    variables = init_variables(model, 0)
     fn = jax.jit(lambda v, x: model.apply(v, preprocess_batch(x, model.config.input)))
     x = jax.random.uniform(jax.random.key(1), (batch, size, size), jnp.float32)
     t0 = time.perf_counter()

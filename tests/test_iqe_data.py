@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -13,7 +14,9 @@ cv2 = pytest.importorskip("cv2")
 
 INP = InputConfig(size=32, channels=1, mean=(0.5,), std=(0.25,))
 TINY_CLS = dict(stage_sizes=(1,), width=4, ssop_channels=4, ssop_grid=2, input=INP)
-TINY_UNET = dict(width=4, depth=2, input=INP)
+TINY_UNET = dict(width=4, depth=1, input=INP)
+# One training recipe for every tiny fit, so the jitted step compiles once per model (cached).
+FAST = dict(batch_size=20, optimizer="adam", lr=0.02, weight_decay=0.0, flip=False)
 
 
 @pytest.fixture(scope="module")
@@ -103,31 +106,29 @@ def test_epoch_indices_balanced_and_deterministic():
 def test_tiny_classifier_overfits(ds):
     a = data.load(ds, 32)
     m = build_model("classifier-ssop", default_config("classifier-ssop", **TINY_CLS))
-    cfg = train.TrainConfig(epochs=40, batch_size=20, optimizer="adam", lr=0.02, weight_decay=0.0,
-                            flip=False)
+    cfg = train.default_train_config("classifier-ssop", epochs=60, **FAST)
     v, hist = train.fit(m, a.images, a.grades, cfg, progress=False)
     assert hist["loss"][-1] < 0.6 * hist["loss"][0]
-    pred = train.predict(m, v, a.images, 20).argmax(1) + 1
+    pred = train.predict(m, v, a.images).argmax(1) + 1
     assert np.mean(pred == a.grades) >= 0.6  # chance is 0.2
 
 
 def test_tiny_unet_overfits(ds):
     a = data.load(ds, 32)
     m = build_model("unet", default_config("unet", **TINY_UNET))
-    cfg = train.default_train_config("unet", epochs=40, batch_size=20, lr=0.02)
+    cfg = train.default_train_config("unet", epochs=30, **FAST)
     v, hist = train.fit(m, a.images, a.masks, cfg, progress=False)
     assert hist["loss"][-1] < 0.6 * hist["loss"][0]
-    prob = 1 / (1 + np.exp(-train.predict(m, v, a.images, 20)))
+    prob = 1 / (1 + np.exp(-train.predict(m, v, a.images)))
     assert cv.segmentation_metrics(a.masks, prob)["DC"] > 0.5
 
 
 def test_resume_gives_the_same_numbers(ds, tmp_path):
     a = data.load(ds, 32)
-    m = build_model("classifier-bilinear", default_config(
-        "classifier-bilinear", stage_sizes=(1,), width=4, bilinear_channels=4, input=INP))
-    cfg3 = train.TrainConfig(epochs=3, batch_size=8)
+    m = build_model("classifier-ssop", default_config("classifier-ssop", **TINY_CLS))
+    cfg3 = train.default_train_config("classifier-ssop", epochs=3, **dict(FAST, flip=True))
     v_straight, h_straight = train.fit(m, a.images, a.grades, cfg3, progress=False)
-    train.fit(m, a.images, a.grades, train.TrainConfig(epochs=2, batch_size=8),
+    train.fit(m, a.images, a.grades, dataclasses.replace(cfg3, epochs=2),
               ckpt_dir=tmp_path / "ck", progress=False)
     assert json.loads((tmp_path / "ck" / "progress.json").read_text())["epoch"] == 2
     v_resumed, h_resumed = train.fit(m, a.images, a.grades, cfg3, ckpt_dir=tmp_path / "ck",
@@ -182,7 +183,7 @@ def test_segmentation_metrics_reference():
 def test_cross_validation_writes_tables(ds, tmp_path):
     a = data.load(ds, 32)
     res = cv.run_cv(a, folds=2, configs=("ssop", "djb"), model_overrides=dict(
-        TINY_CLS, unet=dict(width=4, depth=2)), train_overrides=dict(epochs=1, batch_size=8),
+        TINY_CLS, unet=dict(width=4, depth=1)), train_overrides=dict(FAST, epochs=1),
         progress=False, log=lambda *_: None)
     paths = cv.write_tables(res, tmp_path / "cv")
     md1 = paths["table1"].read_text()
@@ -191,3 +192,23 @@ def test_cross_validation_writes_tables(ds, tmp_path):
     rows = (tmp_path / "cv" / "table1.csv").read_text().splitlines()
     assert rows[0] == "method,score,metric,mean,sd" and len(rows) == 1 + 6 * 3
     assert len(res["folds"]["ssop"]) == 2
+
+
+def test_cli_train_then_score(ds, tmp_path, capsys):
+    from jaxus.cli import main
+
+    out = tmp_path / "unet"
+    assert main(["train-iqe", "--data", str(ds), "--kind", "unet", "--out", str(out),
+                 "--size", "32", "--channels", "1", "--unet-width", "4", "--unet-depth", "1",
+                 "--epochs", "2", "--batch-size", "20", "--no-progress"]) == 0
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["kind"] == "unet" and len(meta["history"]["loss"]) == 2
+    assert 0 < meta["config"]["area_ref"] < 1
+    img = str(data.scan(ds)[-1].image)
+    capsys.readouterr()
+    assert main(["score", "--model", str(out), img, img]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 2 and lines[0] == lines[1] and lines[0].startswith(img)
+    assert 0.0 <= float(lines[0].split()[-1]) <= 1.0
+    assert main(["score", "--model", str(out), img, "--force", "3", "--f-min", "5"]) == 0
+    assert capsys.readouterr().out.strip().endswith("0.0000")

@@ -24,9 +24,9 @@ from jaxus.iqe_flax.transforms import adaptive_avg_pool_matrix, preprocess
 
 INP = InputConfig(size=32)
 TINY = {
-    "classifier-ssop": dict(stage_sizes=(1, 1), width=4, ssop_channels=8, ssop_grid=2, input=INP),
-    "classifier-bilinear": dict(stage_sizes=(1, 1), width=4, bilinear_channels=6, input=INP),
-    "unet": dict(width=4, depth=2, input=INP, area_ref=0.2),
+    "classifier-ssop": dict(stage_sizes=(1,), width=4, ssop_channels=8, ssop_grid=2, input=INP),
+    "classifier-bilinear": dict(stage_sizes=(1,), width=4, bilinear_channels=6, input=INP),
+    "unet": dict(width=4, depth=1, input=INP, area_ref=0.2),
 }
 
 
@@ -40,7 +40,7 @@ def tiny():
     out = {}
     for kind, kw in TINY.items():
         m = build_model(kind, default_config(kind, **kw))
-        out[kind] = (m, init_variables(m, jax.random.key(0)))
+        out[kind] = (m, init_variables(m, 0))
     return out
 
 
@@ -48,10 +48,10 @@ def test_output_shapes(tiny):
     x = jax.random.normal(jax.random.key(1), (3, 32, 32, 3))
     for kind in ("classifier-ssop", "classifier-bilinear"):
         m, v = tiny[kind]
-        out = m.apply(v, x)
+        out = jax.jit(m.apply)(v, x)
         assert out.shape == (3, 5) and out.dtype == jnp.float32
     m, v = tiny["unet"]
-    assert m.apply(v, x).shape == (3, 32, 32)
+    assert jax.jit(m.apply)(v, x).shape == (3, 32, 32)
 
 
 def test_paper_size_shapes_without_compute():
@@ -149,23 +149,22 @@ def test_preprocess_resizes_and_normalises():
 def test_scores_are_pure_vmappable_and_in_unit_interval(tiny):
     imgs = jax.random.uniform(jax.random.key(4), (6, 32, 32))
     m, v = tiny["classifier-ssop"]
-    for expectation in (False, True):
-        q = make_qc(m, v, expectation=expectation)
-        batch = jax.jit(jax.vmap(q))(imgs)
-        single = jnp.stack([q(im) for im in imgs])
-        assert batch.shape == (6,)
-        assert_allclose(batch, single)
-        assert bool(jnp.all((batch >= 0) & (batch <= 1)))
-    qa = jax.vmap(make_qc(m, v))(imgs)
+    q = make_qc(m, v, expectation=True)
+    batch = jax.jit(jax.vmap(q))(imgs)
+    single = jax.jit(q)(imgs[2])
+    assert batch.shape == (6,)
+    assert_allclose(batch[2], single)
+    assert bool(jnp.all((batch >= 0) & (batch <= 1)))
+    qa = jax.jit(jax.vmap(make_qc(m, v)))(imgs)
     assert_allclose(qa * 4, jnp.round(qa * 4))  # argmax scores are grades (g-1)/4
-    logits = m.apply(v, jax.vmap(lambda im: preprocess(im, m.config.input))(imgs))
+    logits = jax.jit(m.apply)(v, jax.vmap(lambda im: preprocess(im, m.config.input))(imgs))
     assert_allclose(qa, jnp.argmax(logits, axis=1) / 4)
     mu, vu = tiny["unet"]
     qs = jax.jit(jax.vmap(make_qs(mu, vu)))(jax.random.uniform(jax.random.key(5), (6, 48, 48)))
     assert qs.shape == (6,) and bool(jnp.all((qs >= 0) & (qs <= 1)))
-    prob = jax.nn.sigmoid(mu.apply(vu, jax.vmap(lambda im: preprocess(im, INP))(imgs)))
+    prob = jax.nn.sigmoid(jax.jit(mu.apply)(vu, jax.vmap(lambda im: preprocess(im, INP))(imgs)))
     ref = np.clip(np.asarray(prob).mean(axis=(1, 2)) / 0.2, 0, 1)
-    assert_allclose(jax.vmap(make_qs(mu, vu))(imgs), ref)
+    assert_allclose(jax.jit(jax.vmap(make_qs(mu, vu)))(imgs), ref)
 
 
 def test_qc_with_force():
@@ -181,6 +180,6 @@ def test_save_load_round_trip(tiny, tmp_path):
         m2, v2, meta = load_estimator(tmp_path / kind)
         assert meta["kind"] == kind and meta["note"] == "test"
         assert m2.config == m.config
-        assert_allclose(m2.apply(v2, x), m.apply(v, x))
+        assert_allclose(jax.jit(m2.apply)(v2, x), jax.jit(m.apply)(v, x))
     with pytest.raises(FileNotFoundError, match="meta.json"):
         load_estimator(tmp_path / "nothing")

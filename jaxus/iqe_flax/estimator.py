@@ -66,9 +66,14 @@ def build_model(kind: str, config=None):
     return UNet(config) if kind == "unet" else Classifier(config)
 
 
-def init_variables(model, key: jax.Array) -> dict:
-    """Initial ``{"params", "batch_stats"}`` for a (1, S, S, C) input of ``model.config.input``."""
-    return dict(_init_fn(model)(key))
+def init_variables(model, seed: int = 0) -> dict:
+    """Initial ``{"params", "batch_stats"}`` for a (1, S, S, C) input of ``model.config.input``.
+
+    Uses the "rbg" PRNG for the initialisers: on XLA:CPU compiling the default threefry init of a
+    ResNet takes several times longer (measured ~5× here), and initial values need no cross-backend
+    bit-stability. Same seed, same machine → same variables.
+    """
+    return dict(_init_fn(model)(jax.random.key(int(seed), impl="rbg")))
 
 
 @functools.lru_cache(maxsize=16)

@@ -200,7 +200,7 @@ def fit(model, images: np.ndarray, targets: np.ndarray, cfg: TrainConfig, *,
       model: ``Classifier`` (targets: (n,) grades 1..5) or ``UNet`` (targets: (n, S, S) masks).
       images: (n, S, S) uint8.
       labels: (n,) used by the balanced sampler (default: ``targets`` for a classifier).
-      variables: initial variables (default: ``init_variables(model, key(seed))``).
+      variables: initial variables (default: ``init_variables(model, cfg.seed)``).
       ckpt_dir: if given, a checkpoint is written after every epoch and training resumes from it.
     Returns:
       variables ``{"params", "batch_stats"}`` and history ``{"loss": [epoch-mean losses]}``.
@@ -213,7 +213,7 @@ def fit(model, images: np.ndarray, targets: np.ndarray, cfg: TrainConfig, *,
     tx = make_optimizer(cfg, steps)
     key = jax.random.key(cfg.seed)
     if variables is None:
-        variables = init_variables(model, jax.random.fold_in(key, 1))
+        variables = init_variables(model, cfg.seed)
     state = TrainState(variables["params"], variables.get("batch_stats", {}),
                        tx.init(variables["params"]), jnp.zeros((), jnp.int32))
     history: dict[str, list] = {"loss": []}
