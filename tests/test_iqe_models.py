@@ -183,3 +183,16 @@ def test_save_load_round_trip(tiny, tmp_path):
         assert_allclose(jax.jit(m2.apply)(v2, x), jax.jit(m.apply)(v, x))
     with pytest.raises(FileNotFoundError, match="meta.json"):
         load_estimator(tmp_path / "nothing")
+
+
+def test_apply_variants_take_variables_as_traced_arguments(tiny):
+    from jaxus.iqe_flax import qc_apply, qs_apply
+
+    imgs = jax.random.uniform(jax.random.key(7), (4, 32, 32))
+    for kind, apply, make in (("classifier-ssop", qc_apply, make_qc), ("unet", qs_apply, make_qs)):
+        m, v = tiny[kind]
+        f = jax.jit(jax.vmap(lambda v, im, m=m, apply=apply: apply(m, v, im), in_axes=(None, 0)))
+        assert_allclose(f(v, imgs), jax.jit(jax.vmap(make(m, v)))(imgs))
+        # a different set of weights changes the output without recompiling the function
+        v2 = jax.tree.map(lambda x: x * 0.5, v)
+        assert f(v2, imgs).shape == (4,)

@@ -5,7 +5,8 @@ Public API (see docs/iqe.md):
 * models: ``Classifier(ClassifierConfig)``, ``UNet(UNetConfig)``, ``InputConfig``;
 * losses: ``dice_loss``, ``jaccard_loss``, ``bce_loss``, ``djb_loss``;
 * scores: ``make_qc(model, variables, expectation=False)``, ``make_qs(model, variables)``,
-  ``qc_with_force(q, force, f_min)``;
+  ``qc_with_force(q, force, f_min)``; ``qc_apply(model, variables, image)`` /
+  ``qs_apply(...)`` take the variables as a traced argument (for big jit-compiled studies);
 * estimators on disk: ``save_estimator(path, kind, config, variables)``,
   ``load_estimator(path) -> (model, variables, meta)``.
 
@@ -23,7 +24,7 @@ from jaxus.iqe_flax.estimator import (
 )
 from jaxus.iqe_flax.losses import bce_loss, dice_loss, djb_loss, jaccard_loss
 from jaxus.iqe_flax.resnet import Classifier, ClassifierConfig
-from jaxus.iqe_flax.score import make_qc, make_qs, qc_with_force
+from jaxus.iqe_flax.score import make_qc, make_qs, qc_apply, qc_with_force, qs_apply
 from jaxus.iqe_flax.transforms import InputConfig, preprocess
 from jaxus.iqe_flax.unet import UNet, UNetConfig
 
@@ -43,6 +44,8 @@ __all__ = [
     "make_qc",
     "make_qs",
     "qc_with_force",
+    "qc_apply",
+    "qs_apply",
     "InputConfig",
     "preprocess",
     "UNet",

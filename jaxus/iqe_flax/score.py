@@ -23,12 +23,36 @@ import jax.numpy as jnp
 
 from jaxus.iqe_flax.transforms import preprocess
 
-__all__ = ["make_qc", "make_qs", "qc_with_force", "grade_to_quality"]
+__all__ = ["make_qc", "make_qs", "qc_apply", "qs_apply", "qc_with_force", "grade_to_quality"]
 
 
 def grade_to_quality(grade: jax.Array) -> jax.Array:
     """Grade 1..5 -> (grade − 1)/4 in [0, 1]."""
     return (jnp.asarray(grade, jnp.float32) - 1.0) / 4.0
+
+
+def qc_apply(model, variables, image: jax.Array, expectation: bool = False) -> jax.Array:
+    """q_c of one (H, W) image with ``variables`` as an explicit (traceable) argument.
+
+    Prefer this inside a large jit-compiled program: closing over ResNet50's ~95 MB of weights (as
+    :func:`make_qc` does) embeds them as constants in the compiled program.
+    """
+    k = model.config.num_classes
+    logits = model.apply(variables, preprocess(image, model.config.input)[None], train=False)[0]
+    if expectation:
+        cls = jnp.sum(jax.nn.softmax(logits) * jnp.arange(k, dtype=jnp.float32))
+    else:
+        cls = jnp.argmax(logits).astype(jnp.float32)
+    return cls / (k - 1)
+
+
+def qs_apply(model, variables, image: jax.Array, threshold: float | None = None) -> jax.Array:
+    """q_s of one (H, W) image with ``variables`` as an explicit argument (see :func:`qc_apply`)."""
+    logits = model.apply(variables, preprocess(image, model.config.input)[None], train=False)[0]
+    m = jax.nn.sigmoid(logits)
+    if threshold is not None:
+        m = (m > threshold).astype(jnp.float32)
+    return jnp.clip(jnp.mean(m) / float(model.config.area_ref), 0.0, 1.0)
 
 
 def make_qc(model, variables, expectation: bool = False) -> Callable[[jax.Array], jax.Array]:
@@ -40,18 +64,7 @@ def make_qc(model, variables, expectation: bool = False) -> Callable[[jax.Array]
       variables: ``{"params", "batch_stats"}``, closed over by the returned function.
       expectation: use the expected grade instead of the argmax grade.
     """
-    cfg = model.config.input
-    k = model.config.num_classes
-
-    def q(image: jax.Array) -> jax.Array:
-        logits = model.apply(variables, preprocess(image, cfg)[None], train=False)[0]
-        if expectation:
-            cls = jnp.sum(jax.nn.softmax(logits) * jnp.arange(k, dtype=jnp.float32))
-        else:
-            cls = jnp.argmax(logits).astype(jnp.float32)
-        return cls / (k - 1)
-
-    return q
+    return lambda image: qc_apply(model, variables, image, expectation)
 
 
 def make_qs(model, variables, threshold: float | None = None) -> Callable[[jax.Array], jax.Array]:
@@ -60,17 +73,7 @@ def make_qs(model, variables, threshold: float | None = None) -> Callable[[jax.A
     q_s = clip(mean(m) / model.config.area_ref, 0, 1) with m the mask probability, or the hard mask
     ``m > threshold`` if ``threshold`` is given.
     """
-    cfg = model.config.input
-    area_ref = float(model.config.area_ref)
-
-    def q(image: jax.Array) -> jax.Array:
-        logits = model.apply(variables, preprocess(image, cfg)[None], train=False)[0]
-        m = jax.nn.sigmoid(logits)
-        if threshold is not None:
-            m = (m > threshold).astype(jnp.float32)
-        return jnp.clip(jnp.mean(m) / area_ref, 0.0, 1.0)
-
-    return q
+    return lambda image: qs_apply(model, variables, image, threshold)
 
 
 def qc_with_force(q: jax.Array, force: jax.Array, f_min: float) -> jax.Array:
