@@ -17,11 +17,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_demo(sub) -> None:
-    p = sub.add_parser("demo", help="BO vs random search on an analytic 6-D function over region A")
-    p.add_argument("--runs", type=int, default=16)
-    p.add_argument("--steps", type=int, default=50)
-    p.add_argument("--kernel", choices=["rbf", "deep"], default="rbf")
+    p = sub.add_parser(
+        "demo",
+        help="BO (RBF and Deep Kernel) vs random search on the analytic Hartmann-6 function over region A",
+    )
+    p.add_argument("--runs", type=int, default=8, help="vmapped BO runs per kernel")
+    p.add_argument("--steps", type=int, default=50, help="BO steps per run (paper: 50)")
+    p.add_argument("--kernels", default="rbf,deep", help="comma-separated: rbf, deep")
+    p.add_argument("--dk-samples", type=int, default=600, help="LHS samples to train the Deep Kernel on")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="directory for summary.json (optional)")
     p.set_defaults(func=_run_demo)
 
 
@@ -33,9 +38,65 @@ def _add_iqe(sub) -> None:
 
 
 def _run_demo(args) -> int:
-    from jaxus.experiments_support import demo
+    import json
+    import time
+    from pathlib import Path
 
-    return demo(args)
+    import jax
+    import numpy as np
+
+    from jaxus import bo, deep_kernel, objectives, space
+
+    kernels = [k.strip() for k in args.kernels.split(",") if k.strip()]
+    bad = sorted(set(kernels) - {"rbf", "deep"})
+    if bad:
+        raise SystemExit(f"jaxus demo: unknown kernel(s) {bad}; allowed: rbf, deep")
+    key = jax.random.PRNGKey(args.seed)
+    k_dk, k_runs, k_rand = jax.random.split(key, 3)
+    cfg = bo.BOConfig(n_steps=args.steps)
+    summary = {"runs": args.runs, "steps": args.steps, "seed": args.seed, "kernels": {}}
+    keys = jax.random.split(k_runs, args.runs)
+    for kernel in kernels:
+        if kernel == "deep":
+            poses = space.latin_hypercube(k_dk, args.dk_samples)
+            q = jax.vmap(objectives.hartmann6_quality)(poses)
+            t0 = time.perf_counter()
+            res = deep_kernel.train(k_dk, poses, q)
+            print(f"deep kernel: trained on {args.dk_samples} LHS samples in "
+                  f"{time.perf_counter() - t0:.1f} s, best val MSE {res.val_loss[res.best_epoch]:.4f}")
+            kcfg = bo.BOConfig(n_steps=args.steps, kernel="deep", deep_kernel_params=res.params)
+        else:
+            kcfg = cfg
+        study = jax.jit(jax.vmap(lambda k, c=kcfg: bo.run(k, objectives.hartmann6_quality, c)))
+        t0 = time.perf_counter()
+        compiled = study.lower(keys).compile()
+        t1 = time.perf_counter()
+        trace = jax.block_until_ready(compiled(keys))
+        t2 = time.perf_counter()
+        best = np.asarray(trace.best_so_far[:, -1])
+        hqr = np.asarray((trace.qualities > 0.8).sum(axis=1))
+        summary["kernels"][kernel] = {
+            "final_best_mean": float(best.mean()),
+            "final_best_sd": float(best.std()),
+            "samples_above_0.8_mean": float(hqr.mean()),
+            "compile_s": round(t1 - t0, 2),
+            "run_s": round(t2 - t1, 2),
+        }
+        print(f"{kernel:>5}: final best {best.mean():.3f} ± {best.std():.3f}, q>0.8 samples/run "
+              f"{hqr.mean():.1f}  (compile {t1 - t0:.1f} s, {args.runs} runs in {t2 - t1:.1f} s)")
+    rand = jax.vmap(lambda k: jax.vmap(objectives.hartmann6_quality)(space.uniform(k, cfg.n_total)))(
+        jax.random.split(k_rand, max(args.runs, 100))
+    )
+    rbest = np.asarray(rand.max(axis=1))
+    summary["random"] = {"final_best_mean": float(rbest.mean()), "final_best_sd": float(rbest.std())}
+    print(f"random: final best {rbest.mean():.3f} ± {rbest.std():.3f} with the same budget "
+          f"({cfg.n_total} evaluations)")
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        print(f"wrote {out / 'summary.json'}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
