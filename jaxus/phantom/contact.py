@@ -1,0 +1,214 @@
+"""MJX contact model: a micro-convex probe pressed on the phantom under hybrid position/force control.
+
+The scene (:data:`SCENE_XML`): the gel surface is a frictionless plane (ultrasound gel lubricates);
+a static *carriage* body is posed per sample at ``(x, y, 0)`` with orientation
+``R = Rz(yaw) Ry(pitch) Rx(roll)`` (the position-controlled axes); the probe hangs from it on a
+slide joint along the probe axis ``-R e_z``, driven by a motor with ``ctrl = f_z`` (the force
+loop). The probe face is a capsule of radius 10 mm whose axis is the elevation direction ``R e_y``:
+its cross-section in the imaging plane (``R e_x``, ``-R e_z``) is the 10 mm arc of the
+micro-convex array. Gravity is off: the robot's force controller compensates the probe's weight.
+
+At rest the slide joint is in equilibrium, so the contact force projected on the probe axis equals
+the commanded ``f_z`` (the quantity a wrist force sensor reports); with a frictionless contact the
+normal force on the surface is ``f_z / cos(tilt)``.
+
+Calibration (soft contact; see ``docs/phantom.md``): for a MuJoCo soft constraint at rest the
+penetration is ``r = f (1 - d(r)) / (d(r) k m_eff)`` with ``k = 1 / (d_max^2 τ^2 ζ^2)``; ``solimp``
+makes the impedance ``d`` rise from 0.8 to 0.95 over 8 mm of penetration, so the gel stiffens
+with force. The capsule-plane pair makes two contact points that share the load, which is folded
+into the calibrated ``τ`` (``Phantom.contact_timeconst``). With τ = 45 ms (P0) the untilted probe
+indents ≈1.5 mm at 5 N and ≈4 mm at 20 N.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxus.phantom.phantoms import Phantom
+
+__all__ = [
+    "SCENE_XML",
+    "PROBE_RADIUS",
+    "ELEVATION_HALF_WIDTH",
+    "ContactState",
+    "rotation",
+    "quaternion",
+    "mjx_model",
+    "settle",
+    "element_height",
+    "coupling",
+]
+
+PROBE_RADIUS = 0.010  # m, radius of curvature of the micro-convex face (MC10-5R10S)
+ELEVATION_HALF_WIDTH = 0.0025  # m, half the elevation aperture (capsule half-length)
+PROBE_MASS = 0.2  # kg
+SLIDE_DAMPING = 60.0  # N s / m; ≈ critical damping of the probe on the gel
+COUPLING_TOLERANCE = 3e-4  # m: gel fills gaps thinner than this between face and surface
+COUPLING_SOFTNESS = 1e-4  # m: width of the smooth step at the tolerance
+
+SCENE_XML = f"""
+<mujoco model="jaxus_phantom">
+  <option timestep="0.002" gravity="0 0 0" cone="pyramidal"/>
+  <default><geom condim="1" solref="0.045 1" solimp="0.8 0.95 0.008 0.5 2"/></default>
+  <worldbody>
+    <geom name="gel" type="plane" size="0.3 0.3 0.01"/>
+    <body name="carriage" pos="0 0 0">
+      <body name="probe" pos="0 0 0">
+        <joint name="slide" type="slide" axis="0 0 -1" damping="{SLIDE_DAMPING}"/>
+        <geom name="face" type="capsule" size="{PROBE_RADIUS}" mass="{PROBE_MASS}"
+              fromto="0 {-ELEVATION_HALF_WIDTH} {PROBE_RADIUS} 0 {ELEVATION_HALF_WIDTH} {PROBE_RADIUS}"/>
+      </body>
+    </body>
+  </worldbody>
+  <actuator><motor joint="slide" gear="1" ctrllimited="false"/></actuator>
+</mujoco>
+"""
+_CARRIAGE = 1  # body id (0 is the world)
+
+
+class ContactState(NamedTuple):
+    """The settled probe. Shapes are for one pose; a vmapped call adds leading batch axes.
+
+    Attributes:
+      apex: (3,) centre of the face arc (the fan's virtual apex) in the phantom frame (m).
+      rot: (3, 3) probe orientation ``R``; columns = lateral, elevation, up (probe axis is -col 2).
+      slide: () settled slide-joint displacement along the probe axis (m).
+      indentation: () depth of the lowest face point below the undeformed surface (m), >= 0.
+      force: () contact force along the probe axis at rest (N); equals the commanded f_z.
+      normal_force: () normal force on the gel surface (N), ``force / cos(tilt)``.
+      contact_fraction: () share of the face (arc × elevation) coupled to the gel, in [0, 1].
+      speed: () residual slide speed after settling (m/s); ≈ 0 when settled.
+    """
+
+    apex: jax.Array
+    rot: jax.Array
+    slide: jax.Array
+    indentation: jax.Array
+    force: jax.Array
+    normal_force: jax.Array
+    contact_fraction: jax.Array
+    speed: jax.Array
+
+
+def rotation(roll: jax.Array, pitch: jax.Array, yaw: jax.Array) -> jax.Array:
+    """``R = Rz(yaw) Ry(pitch) Rx(roll)``, shape (3, 3): roll tilts the imaging plane out of plane
+    (about the lateral axis), pitch tilts it in plane (about the elevation axis), yaw turns it
+    about the vertical."""
+    cr, sr = jnp.cos(roll), jnp.sin(roll)
+    cp, sp = jnp.cos(pitch), jnp.sin(pitch)
+    cy, sy = jnp.cos(yaw), jnp.sin(yaw)
+    one, zero = jnp.ones_like(cr), jnp.zeros_like(cr)
+    rx = jnp.array([[one, zero, zero], [zero, cr, -sr], [zero, sr, cr]])
+    ry = jnp.array([[cp, zero, sp], [zero, one, zero], [-sp, zero, cp]])
+    rz = jnp.array([[cy, -sy, zero], [sy, cy, zero], [zero, zero, one]])
+    return rz @ ry @ rx
+
+
+def quaternion(roll: jax.Array, pitch: jax.Array, yaw: jax.Array) -> jax.Array:
+    """The unit quaternion ``(w, x, y, z)`` of :func:`rotation`, ``q = q_z(yaw) q_y(pitch) q_x(roll)``."""
+    cr, sr = jnp.cos(roll / 2), jnp.sin(roll / 2)
+    cp, sp = jnp.cos(pitch / 2), jnp.sin(pitch / 2)
+    cy, sy = jnp.cos(yaw / 2), jnp.sin(yaw / 2)
+    return jnp.stack(
+        [
+            cy * cp * cr + sy * sp * sr,
+            cy * cp * sr - sy * sp * cr,
+            cy * sp * cr + sy * cp * sr,
+            sy * cp * cr - cy * sp * sr,
+        ]
+    )
+
+
+@functools.cache
+def mjx_model():
+    """The MJX model of :data:`SCENE_XML` (built once, on first use)."""
+    import mujoco
+    from mujoco import mjx
+
+    with jax.ensure_compile_time_eval():  # a cached model must hold concrete arrays, not tracers
+        return mjx.put_model(mujoco.MjModel.from_xml_string(SCENE_XML))
+
+
+def element_height(apex: jax.Array, rot: jax.Array, theta: jax.Array, elev: jax.Array) -> jax.Array:
+    """Height above the undeformed surface of the face point at arc angle ``theta`` and elevation
+    offset ``elev``: ``z(apex + R (ρ sinθ, e, -ρ cosθ))`` with ρ the face radius. Broadcasts."""
+    return (
+        apex[2]
+        + PROBE_RADIUS * (jnp.sin(theta) * rot[2, 0] - jnp.cos(theta) * rot[2, 2])
+        + elev * rot[2, 1]
+    )
+
+
+def coupling(
+    apex: jax.Array, rot: jax.Array, theta: jax.Array, n_elevation: int = 5
+) -> jax.Array:
+    """Acoustic coupling in [0, 1] of the array element at arc angle ``theta`` (any shape):
+    the mean over ``n_elevation`` points across the elevation aperture of
+    ``σ((tol - h) / s)``, the smooth indicator that the face point is within ``tol`` of the gel."""
+    elev = jnp.linspace(-ELEVATION_HALF_WIDTH, ELEVATION_HALF_WIDTH, n_elevation)
+    h = element_height(apex, rot, theta[..., None], elev)
+    return jnp.mean(jax.nn.sigmoid((COUPLING_TOLERANCE - h) / COUPLING_SOFTNESS), axis=-1)
+
+
+def settle(
+    phantom: Phantom,
+    pose: jax.Array,
+    *,
+    steps: int = 200,
+    timestep: float = 0.002,
+    fan_half_angle: float = 0.7,
+) -> ContactState:
+    """Settle the probe at ``pose = [x, y, f_z, roll, pitch, yaw]`` (6,) on ``phantom``.
+
+    Runs ``steps`` MJX steps (``lax.fori_loop``) of the scene with the carriage at ``(x, y, 0)``
+    and orientation :func:`rotation`, the motor at ``ctrl = f_z``, starting with the lowest face
+    point on the surface at rest. Pure and vmappable over ``phantom`` and ``pose``.
+
+    ``fan_half_angle`` (rad) bounds the arc over which ``contact_fraction`` is measured.
+    """
+    from mujoco import mjx
+
+    pose = jnp.asarray(pose, dtype=jnp.float32)
+    if pose.shape != (6,):
+        raise ValueError(f"settle takes one pose of shape (6,) [x, y, f_z, roll, pitch, yaw]; "
+                         f"got {pose.shape} (vmap for batches)")
+    x, y, f_z, roll, pitch, yaw = (pose[i] for i in range(6))
+    rot = rotation(roll, pitch, yaw)
+    base = mjx_model()
+    solref = jnp.stack([phantom.contact_timeconst, jnp.ones_like(phantom.contact_timeconst)])
+    model = base.replace(
+        body_pos=base.body_pos.at[_CARRIAGE].set(jnp.stack([x, y, jnp.zeros_like(x)])),
+        body_quat=base.body_quat.at[_CARRIAGE].set(quaternion(roll, pitch, yaw)),
+        geom_solref=jnp.broadcast_to(solref, base.geom_solref.shape),
+        opt=base.opt.replace(timestep=jnp.asarray(timestep, dtype=base.opt.timestep.dtype)),
+    )
+
+    # Lowest point of the capsule at slide 0: its centre line is R (0, ±e, ρ) from the carriage.
+    def lowest(q):
+        ends = jnp.array([0.0, 1.0, 0.0]) * ELEVATION_HALF_WIDTH
+        centre_z = rot[2, 2] * (PROBE_RADIUS - q)
+        return centre_z - jnp.abs(rot[2] @ ends) - PROBE_RADIUS
+
+    q0 = -lowest(0.0) / rot[2, 2]  # slide that puts the face on the surface (axis z = -rot[2,2])
+    data = mjx.make_data(model)
+    data = data.replace(qpos=data.qpos.at[0].set(-q0), ctrl=data.ctrl.at[0].set(f_z))
+    data = jax.lax.fori_loop(0, steps, lambda _, d: mjx.step(model, d), data)
+    q = data.qpos[0]
+    # The slide axis is -R e_z and positive q moves along it; the carriage sits on the surface.
+    apex = jnp.stack([x, y, 0.0 * x]) + rot @ jnp.array([0.0, 0.0, PROBE_RADIUS]) - rot[:, 2] * q
+    force = -data.qfrc_constraint[0]
+    theta = jnp.linspace(-fan_half_angle, fan_half_angle, 32)
+    return ContactState(
+        apex=apex,
+        rot=rot,
+        slide=q,
+        indentation=jnp.maximum(0.0, -lowest(q)),
+        force=force,
+        normal_force=force / rot[2, 2],
+        contact_fraction=jnp.mean(coupling(apex, rot, theta)),
+        speed=jnp.abs(data.qvel[0]),
+    )

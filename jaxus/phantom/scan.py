@@ -1,0 +1,95 @@
+"""``scan(phantom, pose) -> Scan``: settle the probe, then render the B-mode image and ground truth."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxus.phantom.contact import ContactState, settle
+from jaxus.phantom.phantoms import Phantom
+from jaxus.phantom.ultrasound import ImagingConfig, render
+
+__all__ = ["ScanConfig", "Scan", "scan", "scan_batch"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ScanConfig:
+    """Static settings of one acquisition (hashable). Defaults = the paper's 224×224 images.
+
+    Attributes:
+      image_size: (H, W) pixels.
+      physics_steps: MJX steps of the force loop before the image is taken.
+      timestep: MJX time step (s); ``physics_steps * timestep`` is the settling time.
+      imaging: the remaining :class:`ImagingConfig` fields (its ``image_size`` is overridden).
+    """
+
+    image_size: tuple[int, int] = (224, 224)
+    physics_steps: int = 100
+    timestep: float = 0.004
+    imaging: ImagingConfig = ImagingConfig()
+
+    def __post_init__(self):
+        if not (isinstance(self.physics_steps, int) and self.physics_steps >= 1):
+            raise ValueError(f"physics_steps must be a positive int, got {self.physics_steps!r}")
+        if not 0 < self.timestep <= 0.01:
+            raise ValueError(f"timestep must be in (0, 0.01] s, got {self.timestep!r}")
+        object.__setattr__(self, "image_size", tuple(int(s) for s in self.image_size))
+        object.__setattr__(self, "imaging", dataclasses.replace(self.imaging, image_size=self.image_size))
+
+
+class Scan(NamedTuple):
+    """One acquisition; a vmapped call adds leading batch axes to every field.
+
+    Attributes:
+      image: (H, W) float32 B-mode image in [0, 1].
+      mask: (H, W) float32 ground-truth bladder mask in {0, 1} (inside the fan).
+      quality: () ground-truth normalised quality in [0, 1] (0 when the force is below contact).
+      grade: () int32 ground-truth class 1..5 (``min(5, 1 + floor(5 q))``; 1 below contact).
+      force: () settled contact force along the probe axis (N); equals the commanded f_z.
+      contact: the full :class:`ContactState` (apex, rot, indentation, normal force, ...).
+      visible, centring, sharpness: () the quality factors.
+    """
+
+    image: jax.Array
+    mask: jax.Array
+    quality: jax.Array
+    grade: jax.Array
+    force: jax.Array
+    contact: ContactState
+    visible: jax.Array
+    centring: jax.Array
+    sharpness: jax.Array
+    centroid_angle: jax.Array
+    coupled: jax.Array
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def scan(phantom: Phantom, pose: jax.Array, config: ScanConfig = ScanConfig()) -> Scan:
+    """Acquire one image at ``pose = [x, y, f_z, roll, pitch, yaw]`` (6,), SI units (see space.py).
+
+    Pure, jit-compiled (``config`` is static) and vmappable over ``phantom`` and ``pose``:
+    ``jax.vmap(scan, in_axes=(None, 0))(PHANTOMS["P0"], poses)`` or, over stacked phantoms,
+    ``jax.vmap(scan, in_axes=(0, 0))(stack_phantoms([...]), poses)``.
+    """
+    if not isinstance(phantom, Phantom):
+        raise TypeError(f"phantom must be a jaxus.phantom.Phantom, got {type(phantom).__name__}")
+    pose = jnp.asarray(pose)
+    if pose.shape != (6,):
+        raise ValueError(f"scan takes one pose of shape (6,) [x, y, f_z, roll, pitch, yaw], got "
+                         f"{pose.shape}; use jax.vmap(scan, in_axes=(None, 0)) or scan_batch for batches")
+    im = config.imaging
+    state = settle(phantom, pose, steps=config.physics_steps, timestep=config.timestep,
+                   fan_half_angle=im.fan_half_angle)
+    out = render(phantom, state, im)
+    return Scan(out.image, out.mask, out.quality, out.grade, state.force, state,
+                out.visible, out.centring, out.sharpness, out.centroid_angle, out.coupled)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def scan_batch(phantom: Phantom, poses: jax.Array, config: ScanConfig = ScanConfig()) -> Scan:
+    """``vmap(scan)`` over poses ``(n, 6)`` on one phantom; fields gain a leading (n,) axis."""
+    return jax.vmap(lambda p: scan(phantom, p, config))(poses)
