@@ -22,7 +22,7 @@ and ``G_tgc = 2 f α_tgc (r − ρ)``. The image is ``clip((20 log10 A + gain) /
 
 Ground-truth quality (documented in ``docs/phantom.md``):
 
-    q = S(v; 0.6, 0.85) · exp(−½ (θ_c / 0.3)^4) · S(s_b; 0.1, 0.5) · S(κ; 0.8, 0.98) · 1[f ≥ f_min],
+    q = S(v; 0.5, 0.75) · exp(−½ (θ_c / 0.22)^4) · S(s_b; 0.1, 0.4) · S(κ; 0.8, 0.98) · 1[f ≥ f_min],
 
 with ``S(x; lo, hi)`` the smoothstep from 0 at ``lo`` to 1 at ``hi``; ``v`` = coupled visible bladder
 area / area of the bladder's largest vertical central section; ``θ_c`` = polar angle of the bladder
@@ -69,9 +69,9 @@ class ImagingConfig:
     fan_half_angle: float = 0.7
     depth: float = 0.11
     frequency_mhz: float = 5.0
-    tgc_attenuation: float = 0.28
+    tgc_attenuation: float = 0.36
     dynamic_range_db: float = 50.0
-    gain_db: float = 26.0
+    gain_db: float = 22.0
     speckle_spacing: float = 4e-4
     psf_axial: float = 3e-4
     psf_lateral: float = 7e-4
@@ -113,10 +113,10 @@ class Rendered(NamedTuple):
 
 
 # Quality-rule constants (see the module docstring); tuned so that ≈9% of region A is HQR on P0-P2.
-Q_VISIBLE = (0.6, 0.85)  # visible-area share: smoothstep from .. to
-Q_CENTRING_SIGMA = 0.3  # rad, of the flat-top centring exp(-½ (θ_c / σ)^4)
+Q_VISIBLE = (0.5, 0.75)  # visible-area share: smoothstep from .. to
+Q_CENTRING_SIGMA = 0.22  # rad, of the flat-top centring exp(-½ (θ_c / σ)^4)
 Q_SHARPNESS_GAIN = 3.0  # k in 1 / (1 + k |n · e_elev|)
-Q_SHARPNESS = (0.1, 0.5)
+Q_SHARPNESS = (0.1, 0.4)
 Q_CONTACT = (0.8, 0.98)
 FORCE_GATE_SOFTNESS = 0.25  # N
 URINE_ATTENUATION = 0.02  # dB/cm/MHz
