@@ -72,10 +72,15 @@ def main(argv=None) -> int:
         "host": platform.node(),
         "config": dataclasses.asdict(cfg),
     }
-    print(f"n={args.n} size={args.size} steps={args.steps} on {res['device_kind']} (jax {jax.__version__})")
+    print(
+        f"n={args.n} size={args.size} steps={args.steps} "
+        f"on {res['device_kind']} (jax {jax.__version__})"
+    )
     print(f"compile (+first run): {compile_s:.2f} s")
-    print(f"run: median {res['run_s_median']:.3f} s over {args.repeats} "
-          f"({res['poses_per_s']:.0f} poses/s); max rel force error {force_err:.2e}")
+    print(
+        f"run: median {res['run_s_median']:.3f} s over {args.repeats} "
+        f"({res['poses_per_s']:.0f} poses/s); max rel force error {force_err:.2e}"
+    )
     if args.out:
         with open(args.out, "w") as fh:
             json.dump(res, fh, indent=2)

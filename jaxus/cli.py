@@ -32,11 +32,15 @@ def _run_demo(args) -> int:
 
 
 def _add_simulate_dataset(sub) -> None:
-    p = sub.add_parser("simulate-dataset",
-                       help="write the simulated image-quality dataset (PNG classes 1..5, masks, polygons)")
+    p = sub.add_parser(
+        "simulate-dataset",
+        help="write the simulated image-quality dataset (PNG classes 1..5, masks, polygons)",
+    )
     p.add_argument("--out", required=True, help="dataset root directory")
     p.add_argument("--n", type=int, default=2290, help="number of images (paper: 2290)")
-    p.add_argument("--val-fraction", type=float, default=0.1, help="share in the val split (2290 -> 229)")
+    p.add_argument(
+        "--val-fraction", type=float, default=0.1, help="share in the val split (2290 -> 229)"
+    )
     p.add_argument("--size", type=int, default=224, help="image side in pixels")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--phantoms", default="P0,P1,P2", help="comma-separated phantom names")
@@ -61,7 +65,8 @@ def _run_simulate_dataset(args) -> int:
     def progress(b, counts, quota):
         print(f"batch {b}: per-grade {counts.tolist()} of {quota.tolist()}", flush=True)
 
-    records = sample_balanced(jax.random.key(args.seed), args.n, phantoms, config, progress=progress)
+    key = jax.random.key(args.seed)
+    records = sample_balanced(key, args.n, phantoms, config, progress=progress)
     n_val = round(args.n * args.val_fraction)
     manifest = write_dataset(args.out, records, n_val=n_val, seed=args.seed)
     print(f"wrote {len(records)} images ({len(records) - n_val} train, {n_val} val): {manifest}")

@@ -43,18 +43,22 @@ NAMES = ("P0", "P1", "P2")
 _scan_stacked = jax.jit(jax.vmap(functools.partial(scan, config=CFG), in_axes=(0, 0)))
 
 
+def _head(a, n):
+    return np.asarray(a)[:n]
+
+
 def _scans(names, poses: np.ndarray):
     """Scans of ``poses[i]`` on phantom ``names[i]`` (or one name for all), in padded chunks."""
     if isinstance(names, str):
         names = [names] * len(poses)
     out = []
     for i in range(0, len(poses), BATCH):
-        chunk, nm = poses[i:i + BATCH], list(names[i:i + BATCH])
+        chunk, nm = poses[i : i + BATCH], list(names[i : i + BATCH])
         pad = np.concatenate([chunk, np.repeat(chunk[:1], BATCH - len(chunk), 0)])
         nm = nm + [nm[0]] * (BATCH - len(nm))
         phs = stack_phantoms([PHANTOMS[n] for n in nm])
         s = _scan_stacked(phs, jnp.asarray(pad, jnp.float32))
-        out.append(jax.tree_util.tree_map(lambda a, n=len(chunk): np.asarray(a)[:n], s))
+        out.append(jax.tree_util.tree_map(functools.partial(_head, n=len(chunk)), s))
     return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *out)
 
 
@@ -221,8 +225,9 @@ def test_assign_splits_is_stratified():
 
 def test_dataset_writer_round_trips(tmp_path):
     cv2 = pytest.importorskip("cv2")
-    recs = sample_balanced(jax.random.key(1), 10, ("P0", "P1"), CFG, screen_size=48,
-                           batch=BATCH, render_batch=BATCH)
+    recs = sample_balanced(
+        jax.random.key(1), 10, ("P0", "P1"), CFG, screen_size=48, batch=BATCH, render_batch=BATCH
+    )
     assert sorted(r.grade for r in recs) == [1, 1, 2, 2, 3, 3, 4, 4, 5, 5]
     root = str(tmp_path / "ds")
     write_dataset(root, recs, n_val=1, seed=0)
@@ -238,8 +243,12 @@ def test_dataset_writer_round_trips(tmp_path):
         np.testing.assert_array_equal(msk, rec.mask)
         assert set(np.unique(msk)) <= {0, 255}
         assert int(row["grade"]) == rec.grade and row["phantom"] == rec.phantom
-        np.testing.assert_allclose([float(row[k]) for k in ("x", "y", "f_z", "roll", "pitch", "yaw")],
-                                   rec.pose, rtol=1e-5, atol=1e-9)
+        np.testing.assert_allclose(
+            [float(row[k]) for k in ("x", "y", "f_z", "roll", "pitch", "yaw")],
+            rec.pose,
+            rtol=1e-5,
+            atol=1e-9,
+        )
         with open(os.path.join(root, row["polygon"])) as fh:
             poly = json.load(fh)
         assert poly["image"] == row["image"] and (poly["width"], poly["height"]) == (48, 48)

@@ -1,4 +1,4 @@
-"""The simulated world: MJX probe contact, bladder phantoms P0/P1/P2, B-mode synthesis, ground truth.
+"""The simulated world: MJX probe contact, bladder phantoms P0/P1/P2, B-mode images, ground truth.
 
 Public names: :data:`PHANTOMS`, :class:`Phantom`, :func:`make_phantom`, :func:`stack_phantoms`,
 :func:`scan` / :func:`scan_batch` returning :class:`Scan`, :class:`ScanConfig`, :func:`settle`

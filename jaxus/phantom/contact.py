@@ -1,4 +1,5 @@
-"""MJX contact model: a micro-convex probe pressed on the phantom under hybrid position/force control.
+"""MJX contact model: a micro-convex probe pressed on the phantom under hybrid position/force
+control.
 
 The scene (:data:`SCENE_XML`): the gel surface is a frictionless plane (ultrasound gel lubricates);
 a static *carriage* body is posed per sample at ``(x, y, 0)`` with orientation
@@ -60,7 +61,8 @@ SCENE_XML = f"""
       <body name="probe" pos="0 0 0">
         <joint name="slide" type="slide" axis="0 0 -1" damping="{SLIDE_DAMPING}"/>
         <geom name="face" type="capsule" size="{PROBE_RADIUS}" mass="{PROBE_MASS}"
-              fromto="0 {-ELEVATION_HALF_WIDTH} {PROBE_RADIUS} 0 {ELEVATION_HALF_WIDTH} {PROBE_RADIUS}"/>
+              fromto="0 {-ELEVATION_HALF_WIDTH} {PROBE_RADIUS}
+                      0 {ELEVATION_HALF_WIDTH} {PROBE_RADIUS}"/>
       </body>
     </body>
   </worldbody>
@@ -109,7 +111,8 @@ def rotation(roll: jax.Array, pitch: jax.Array, yaw: jax.Array) -> jax.Array:
 
 
 def quaternion(roll: jax.Array, pitch: jax.Array, yaw: jax.Array) -> jax.Array:
-    """The unit quaternion ``(w, x, y, z)`` of :func:`rotation`, ``q = q_z(yaw) q_y(pitch) q_x(roll)``."""
+    """The unit quaternion ``(w, x, y, z)`` of :func:`rotation`:
+    ``q = q_z(yaw) q_y(pitch) q_x(roll)``."""
     cr, sr = jnp.cos(roll / 2), jnp.sin(roll / 2)
     cp, sp = jnp.cos(pitch / 2), jnp.sin(pitch / 2)
     cy, sy = jnp.cos(yaw / 2), jnp.sin(yaw / 2)
@@ -143,9 +146,7 @@ def element_height(apex: jax.Array, rot: jax.Array, theta: jax.Array, elev: jax.
     )
 
 
-def coupling(
-    apex: jax.Array, rot: jax.Array, theta: jax.Array, n_elevation: int = 5
-) -> jax.Array:
+def coupling(apex: jax.Array, rot: jax.Array, theta: jax.Array, n_elevation: int = 5) -> jax.Array:
     """Acoustic coupling in [0, 1] of the array element at arc angle ``theta`` (any shape):
     the mean over ``n_elevation`` points across the elevation aperture of
     ``σ((tol - h) / s)``, the smooth indicator that the face point is within ``tol`` of the gel."""
@@ -174,8 +175,10 @@ def settle(
 
     pose = jnp.asarray(pose, dtype=jnp.float32)
     if pose.shape != (6,):
-        raise ValueError(f"settle takes one pose of shape (6,) [x, y, f_z, roll, pitch, yaw]; "
-                         f"got {pose.shape} (vmap for batches)")
+        raise ValueError(
+            f"settle takes one pose of shape (6,) [x, y, f_z, roll, pitch, yaw]; "
+            f"got {pose.shape} (vmap for batches)"
+        )
     x, y, f_z, roll, pitch, yaw = (pose[i] for i in range(6))
     rot = rotation(roll, pitch, yaw)
     base = mjx_model()

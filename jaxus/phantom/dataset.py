@@ -3,7 +3,8 @@
 Layout (agreed with the IQE side; do not change)::
 
     ROOT/
-      manifest.csv           id,split,grade,quality,phantom,x,y,f_z,roll,pitch,yaw,force,image,mask,polygon
+      manifest.csv   header: id,split,grade,quality,phantom,x,y,f_z,roll,pitch,yaw,force,
+                             image,mask,polygon
       images/<grade>/<id>.png   8-bit grayscale H×W, class folders 1..5
       masks/<id>.png            8-bit, 0 or 255
       polygons/<id>.json        {"image": ..., "width": W, "height": H, "polygons": [[[x, y], ...]]}
@@ -12,7 +13,7 @@ Sampling (the paper's 2290 = 2061 train + 229 val images, balanced over the grad
 batches per phantom, half from a Latin hypercube over region A and half from a Gaussian around that
 phantom's best screened pose (σ drawn from {0.08, 0.2, 0.35} of each range, clipped to A), because
 grades 2-5 are rare under plain LHS. Each batch is screened at a small image size; only poses whose
-grade still has quota are rendered at full size, and a pose is kept if its full-size grade has quota.
+grade still has quota are rendered at full size; a pose is kept if its full-size grade has quota.
 The phantoms take turns, so every class holds images from every phantom. The split is stratified by
 grade: ``round(n_val · count_c / n)`` (largest remainder) of each class go to ``val``, chosen by a
 seeded permutation. Same seed → same dataset.
@@ -47,9 +48,25 @@ __all__ = [
     "contact_sheet",
 ]
 
-MANIFEST_FIELDS = ("id", "split", "grade", "quality", "phantom", "x", "y", "f_z", "roll", "pitch",
-                   "yaw", "force", "image", "mask", "polygon")
+MANIFEST_FIELDS = (
+    "id",
+    "split",
+    "grade",
+    "quality",
+    "phantom",
+    "x",
+    "y",
+    "f_z",
+    "roll",
+    "pitch",
+    "yaw",
+    "force",
+    "image",
+    "mask",
+    "polygon",
+)
 NEAR_BEST_SIGMAS = (0.08, 0.2, 0.35)
+_DEFAULT_CONFIG = ScanConfig()
 
 
 class Record(NamedTuple):
@@ -86,7 +103,7 @@ def sample_balanced(
     key: jax.Array,
     n: int,
     phantoms: Sequence[str] = ("P0", "P1", "P2"),
-    config: ScanConfig = ScanConfig(),
+    config: ScanConfig = _DEFAULT_CONFIG,
     *,
     screen_size: int = 32,
     batch: int = 256,
@@ -115,8 +132,12 @@ def sample_balanced(
     for c, qc in enumerate(_quotas(n)):
         share = _quotas(int(qc), n_ph)
         quota[:, c] = np.roll(share, c)
-    screen = ScanConfig(image_size=(screen_size, screen_size), physics_steps=config.physics_steps,
-                        timestep=config.timestep, imaging=config.imaging)
+    screen = ScanConfig(
+        image_size=(screen_size, screen_size),
+        physics_steps=config.physics_steps,
+        timestep=config.timestep,
+        imaging=config.imaging,
+    )
     best: list[np.ndarray | None] = [None] * n_ph
     records: list[Record] = []
     counts = np.zeros((n_ph, 5), dtype=int)
@@ -141,7 +162,7 @@ def sample_balanced(
                 keep.append(i)
                 left[g[i] - 1] -= 1
         for start in range(0, len(keep), render_batch):
-            chunk = keep[start:start + render_batch]
+            chunk = keep[start : start + render_batch]
             padded = chunk + [chunk[0]] * (render_batch - len(chunk))
             fine = scan_batch(ph, jnp.asarray(poses[padded]), config)
             fg = np.asarray(fine.grade)
@@ -152,13 +173,24 @@ def sample_balanced(
                 c = int(fg[j]) - 1
                 if counts[k, c] < quota[k, c]:
                     counts[k, c] += 1
-                    records.append(Record(name, poses[i].astype(np.float64), int(fg[j]),
-                                          float(fq[j]), float(ff[j]), imgs[j], masks[j]))
+                    records.append(
+                        Record(
+                            name,
+                            poses[i].astype(np.float64),
+                            int(fg[j]),
+                            float(fq[j]),
+                            float(ff[j]),
+                            imgs[j],
+                            masks[j],
+                        )
+                    )
         if progress is not None:
             progress(b, counts.sum(0), quota.sum(0))
     if not np.all(counts >= quota):
-        raise RuntimeError(f"could not balance the grades in {max_batches} batches: got "
-                           f"{counts.tolist()}, want {quota.tolist()}; raise max_batches")
+        raise RuntimeError(
+            f"could not balance the grades in {max_batches} batches: got "
+            f"{counts.tolist()}, want {quota.tolist()}; raise max_batches"
+        )
     return records
 
 
@@ -187,8 +219,9 @@ def mask_polygons(mask: np.ndarray) -> list[list[list[int]]]:
     """Outer contour of the largest blob of a 0/255 mask as ``[[[x, y], ...]]``; ``[]`` if empty."""
     import cv2
 
-    contours, _ = cv2.findContours((mask > 0).astype(np.uint8), cv2.RETR_EXTERNAL,
-                                   cv2.CHAIN_APPROX_SIMPLE)
+    contours, _ = cv2.findContours(
+        (mask > 0).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE
+    )
     if not contours:
         return []
     c = max(contours, key=cv2.contourArea)
@@ -214,14 +247,35 @@ def write_dataset(root: str, records: Sequence[Record], *, n_val: int, seed: int
             img = f"images/{r.grade}/{rid}.png"
             msk = f"masks/{rid}.png"
             poly = f"polygons/{rid}.json"
-            if not (cv2.imwrite(os.path.join(root, img), r.image)
-                    and cv2.imwrite(os.path.join(root, msk), r.mask)):
+            if not (
+                cv2.imwrite(os.path.join(root, img), r.image)
+                and cv2.imwrite(os.path.join(root, msk), r.mask)
+            ):
                 raise OSError(f"could not write PNGs under {root}")
             with open(os.path.join(root, poly), "w") as pf:
-                json.dump({"image": img, "width": int(r.image.shape[1]),
-                           "height": int(r.image.shape[0]), "polygons": mask_polygons(r.mask)}, pf)
-            w.writerow([rid, s, r.grade, f"{r.quality:.6f}", r.phantom,
-                        *(f"{v:.6g}" for v in r.pose), f"{r.force:.4f}", img, msk, poly])
+                json.dump(
+                    {
+                        "image": img,
+                        "width": int(r.image.shape[1]),
+                        "height": int(r.image.shape[0]),
+                        "polygons": mask_polygons(r.mask),
+                    },
+                    pf,
+                )
+            w.writerow(
+                [
+                    rid,
+                    s,
+                    r.grade,
+                    f"{r.quality:.6f}",
+                    r.phantom,
+                    *(f"{v:.6g}" for v in r.pose),
+                    f"{r.force:.4f}",
+                    img,
+                    msk,
+                    poly,
+                ]
+            )
     return manifest
 
 
@@ -231,8 +285,12 @@ def read_manifest(root: str) -> list[dict[str, str]]:
         return list(csv.DictReader(fh))
 
 
-def contact_sheet(path: str, phantoms: Sequence[str] = ("P0", "P1", "P2"),
-                  config: ScanConfig = ScanConfig(), poses: np.ndarray | None = None) -> str:
+def contact_sheet(
+    path: str,
+    phantoms: Sequence[str] = ("P0", "P1", "P2"),
+    config: ScanConfig = _DEFAULT_CONFIG,
+    poses: np.ndarray | None = None,
+) -> str:
     """A PNG grid of scans: one row per phantom, one column per pose, the ground-truth mask outline
     in red and ``grade / quality / force`` in each title. Returns ``path``."""
     import matplotlib
@@ -241,16 +299,20 @@ def contact_sheet(path: str, phantoms: Sequence[str] = ("P0", "P1", "P2"),
     import matplotlib.pyplot as plt
 
     if poses is None:
-        poses = np.array([
-            [0.006, 0.000, 14.0, -0.05, 0.05, 0.10],   # near the best view
-            [0.025, -0.006, 10.0, 0.10, 0.10, 0.30],   # off-centre, tilted
-            [-0.030, 0.010, 8.0, -0.15, -0.15, -0.40],  # far off, oblique
-            [0.000, 0.015, 12.0, 0.20, 0.00, 0.00],    # out-of-plane section
-            [0.006, 0.000, 6.2, 0.00, 0.20, 0.10],     # low force, rocked: edge dropout
-            [0.006, 0.000, 5.0, 0.00, 0.00, 0.10],     # below contact force
-        ], dtype=np.float32)
-    fig, axes = plt.subplots(len(phantoms), len(poses), figsize=(2.2 * len(poses), 2.4 * len(phantoms)),
-                             squeeze=False)
+        poses = np.array(
+            [
+                [0.006, 0.000, 14.0, -0.05, 0.05, 0.10],  # near the best view
+                [0.025, -0.006, 10.0, 0.10, 0.10, 0.30],  # off-centre, tilted
+                [-0.030, 0.010, 8.0, -0.15, -0.15, -0.40],  # far off, oblique
+                [0.000, 0.015, 12.0, 0.20, 0.00, 0.00],  # out-of-plane section
+                [0.006, 0.000, 6.2, 0.00, 0.20, 0.10],  # low force, rocked: edge dropout
+                [0.006, 0.000, 5.0, 0.00, 0.00, 0.10],  # below contact force
+            ],
+            dtype=np.float32,
+        )
+    fig, axes = plt.subplots(
+        len(phantoms), len(poses), figsize=(2.2 * len(poses), 2.4 * len(phantoms)), squeeze=False
+    )
     for i, name in enumerate(phantoms):
         s = scan_batch(PHANTOMS[name], jnp.asarray(poses), config)
         for j in range(len(poses)):
@@ -258,8 +320,11 @@ def contact_sheet(path: str, phantoms: Sequence[str] = ("P0", "P1", "P2"),
             ax.imshow(np.asarray(s.image[j]), cmap="gray", vmin=0, vmax=1)
             if float(s.mask[j].sum()) > 0:
                 ax.contour(np.asarray(s.mask[j]), [0.5], colors="r", linewidths=0.6)
-            ax.set_title(f"{name} grade {int(s.grade[j])} q={float(s.quality[j]):.2f}\n"
-                         f"f={float(s.force[j]):.1f} N", fontsize=7)
+            ax.set_title(
+                f"{name} grade {int(s.grade[j])} q={float(s.quality[j]):.2f}\n"
+                f"f={float(s.force[j]):.1f} N",
+                fontsize=7,
+            )
             ax.axis("off")
     fig.tight_layout()
     fig.savefig(path, dpi=110)

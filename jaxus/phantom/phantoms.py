@@ -6,9 +6,9 @@ urinary bladder is an ellipsoid
 
     ((R_b^T (p - c)) / a)^2 summed over axes <= 1,   a = axes * fill^(1/3),
 
-with ``R_b`` a rotation by ``bladder_yaw`` about ``z``. P1 and P2 cover P0 with a ballistic-gel layer
-of 0.38 in (9.7 mm) and 0.63 in (16 mm): the bladder sits deeper by the layer thickness, the layer is
-stiffer (less indentation) and attenuates more, so the quality landscape shifts between them.
+with ``R_b`` a rotation by ``bladder_yaw`` about ``z``. P1 and P2 cover P0 with a ballistic-gel
+layer of 0.38 in (9.7 mm) and 0.63 in (16 mm): the bladder sits deeper by the layer thickness, the
+layer is stiffer (less indentation) and attenuates more, so the quality landscape shifts.
 
 A :class:`Phantom` is a ``flax.struct.dataclass`` whose every field is an array, so a batch of
 phantoms (:func:`stack_phantoms`) is itself a ``Phantom`` and ``vmap(scan, in_axes=(0, 0))`` works.
@@ -101,7 +101,9 @@ def make_phantom(
     c = np.asarray(bladder_center, dtype=np.float64)
     a = np.asarray(bladder_axes, dtype=np.float64)
     if c.shape != (3,) or a.shape != (3,):
-        raise ValueError(f"bladder_center and bladder_axes need shape (3,), got {c.shape}, {a.shape}")
+        raise ValueError(
+            f"bladder_center and bladder_axes need shape (3,), got {c.shape}, {a.shape}"
+        )
     if not (np.all(np.isfinite(c)) and np.all(np.isfinite(a)) and np.all(a > 0)):
         raise ValueError(f"bladder_axes must be positive and finite, got {a}, centre {c}")
     fill = _positive("bladder_fill", bladder_fill)

@@ -1,4 +1,4 @@
-"""``scan(phantom, pose) -> Scan``: settle the probe, then render the B-mode image and ground truth."""
+"""``scan(phantom, pose) -> Scan``: settle the probe, then render the image and its ground truth."""
 
 from __future__ import annotations
 
@@ -38,7 +38,9 @@ class ScanConfig:
         if not 0 < self.timestep <= 0.01:
             raise ValueError(f"timestep must be in (0, 0.01] s, got {self.timestep!r}")
         object.__setattr__(self, "image_size", tuple(int(s) for s in self.image_size))
-        object.__setattr__(self, "imaging", dataclasses.replace(self.imaging, image_size=self.image_size))
+        object.__setattr__(
+            self, "imaging", dataclasses.replace(self.imaging, image_size=self.image_size)
+        )
 
 
 class Scan(NamedTuple):
@@ -79,14 +81,32 @@ def scan(phantom: Phantom, pose: jax.Array, config: ScanConfig = ScanConfig()) -
         raise TypeError(f"phantom must be a jaxus.phantom.Phantom, got {type(phantom).__name__}")
     pose = jnp.asarray(pose)
     if pose.shape != (6,):
-        raise ValueError(f"scan takes one pose of shape (6,) [x, y, f_z, roll, pitch, yaw], got "
-                         f"{pose.shape}; use jax.vmap(scan, in_axes=(None, 0)) or scan_batch for batches")
+        raise ValueError(
+            f"scan takes one pose of shape (6,) [x, y, f_z, roll, pitch, yaw], got "
+            f"{pose.shape}; use jax.vmap(scan, in_axes=(None, 0)) or scan_batch for batches"
+        )
     im = config.imaging
-    state = settle(phantom, pose, steps=config.physics_steps, timestep=config.timestep,
-                   fan_half_angle=im.fan_half_angle)
+    state = settle(
+        phantom,
+        pose,
+        steps=config.physics_steps,
+        timestep=config.timestep,
+        fan_half_angle=im.fan_half_angle,
+    )
     out = render(phantom, state, im)
-    return Scan(out.image, out.mask, out.quality, out.grade, state.force, state,
-                out.visible, out.centring, out.sharpness, out.centroid_angle, out.coupled)
+    return Scan(
+        out.image,
+        out.mask,
+        out.quality,
+        out.grade,
+        state.force,
+        state,
+        out.visible,
+        out.centring,
+        out.sharpness,
+        out.centroid_angle,
+        out.coupled,
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("config",))

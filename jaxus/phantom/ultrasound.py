@@ -22,13 +22,14 @@ and ``G_tgc = 2 f α_tgc (r − ρ)``. The image is ``clip((20 log10 A + gain) /
 
 Ground-truth quality (documented in ``docs/phantom.md``):
 
-    q = S(v; 0.5, 0.75) · exp(−½ (θ_c / 0.22)^4) · S(s_b; 0.1, 0.4) · S(κ; 0.8, 0.98) · 1[f ≥ f_min],
+    q = S(v; 0.5, 0.75) · exp(−½ (θ_c / 0.22)^4) · S(s_b; 0.1, 0.4) · S(κ; 0.8, 0.98)
+        · 1[f ≥ f_min],
 
-with ``S(x; lo, hi)`` the smoothstep from 0 at ``lo`` to 1 at ``hi``; ``v`` = coupled visible bladder
-area / area of the bladder's largest vertical central section; ``θ_c`` = polar angle of the bladder
-centroid seen from the apex (0 = centred); ``s_b`` = boundary sharpness, the mean of
-``1 / (1 + 3 |n · e_elev|)`` over the imaged wall (``n`` the wall normal: walls oblique to the imaging
-plane blur over the slice thickness); ``κ`` = face contact fraction.
+with ``S(x; lo, hi)`` the smoothstep from 0 at ``lo`` to 1 at ``hi``; ``v`` = coupled visible
+bladder area / area of the bladder's largest vertical central section; ``θ_c`` = polar angle of the
+bladder centroid seen from the apex (0 = centred); ``s_b`` = boundary sharpness, the mean of
+``1 / (1 + 3 |n · e_elev|)`` over the imaged wall (``n`` the wall normal: walls oblique to the
+imaging plane blur over the slice thickness); ``κ`` = face contact fraction.
 The 1–5 grade is ``1 + floor(5 q)`` capped at 5, and grade 1 whenever ``f < f_min``; so
 ``q > 0.8`` (the paper's HQR) is grade 5.
 """
@@ -131,7 +132,11 @@ def fan_mask(config: ImagingConfig) -> np.ndarray:
     u, w = config.grid()
     uu, ww = np.meshgrid(u, w)
     r, th = np.hypot(uu, ww), np.arctan2(uu, ww)
-    return (r >= PROBE_RADIUS) & (r <= PROBE_RADIUS + config.depth) & (np.abs(th) <= config.fan_half_angle)
+    return (
+        (r >= PROBE_RADIUS)
+        & (r <= PROBE_RADIUS + config.depth)
+        & (np.abs(th) <= config.fan_half_angle)
+    )
 
 
 def grade_of(quality: jax.Array, coupled: jax.Array) -> jax.Array:
@@ -141,7 +146,7 @@ def grade_of(quality: jax.Array, coupled: jax.Array) -> jax.Array:
 
 
 def _smoothstep(x: jax.Array, lo: float, hi: float) -> jax.Array:
-    """``3t² − 2t³`` with ``t = clip((x − lo) / (hi − lo), 0, 1)``: 0 below ``lo``, 1 above ``hi``."""
+    """``3t² − 2t³`` with ``t = clip((x − lo) / (hi − lo), 0, 1)``: 0 below lo, 1 above hi."""
     t = jnp.clip((x - lo) / (hi - lo), 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
 
@@ -155,16 +160,20 @@ def _fmix(h: jax.Array) -> jax.Array:
     return h ^ (h >> jnp.uint32(16))
 
 
-def _lattice_gauss(idx: jax.Array, seed: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Two independent N(0, 1) values per integer lattice point ``idx: (..., 3)`` (Box-Muller)."""
+def _lattice_pair(idx: jax.Array, seed: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Two independent zero-mean, unit-variance uniform values per lattice point ``idx: (..., 3)``
+    (the 16-bit halves of one hash; blending and the PSF make the field near-Gaussian)."""
     i = idx.astype(jnp.uint32)
-    h = _fmix(i[..., 0] * jnp.uint32(0x8DA6B343) ^ i[..., 1] * jnp.uint32(0xD8163841)
-              ^ i[..., 2] * jnp.uint32(0xCB1AB31F) ^ _fmix(seed + jnp.uint32(0x9E3779B9)))
-    h2 = _fmix(h ^ jnp.uint32(0x68E31DA4))
-    u1 = ((h >> jnp.uint32(8)).astype(jnp.float32) + 0.5) * (1.0 / 2**24)
-    u2 = (h2 >> jnp.uint32(8)).astype(jnp.float32) * (1.0 / 2**24)
-    rad = jnp.sqrt(-2.0 * jnp.log(u1))
-    return rad * jnp.cos(2 * jnp.pi * u2), rad * jnp.sin(2 * jnp.pi * u2)
+    h = _fmix(
+        i[..., 0] * jnp.uint32(0x8DA6B343)
+        ^ i[..., 1] * jnp.uint32(0xD8163841)
+        ^ i[..., 2] * jnp.uint32(0xCB1AB31F)
+        ^ seed
+    )
+    lo = (h & jnp.uint32(0xFFFF)).astype(jnp.float32)
+    hi = (h >> jnp.uint32(16)).astype(jnp.float32)
+    scale = np.sqrt(12.0) / 65536.0
+    return (lo + 0.5) * scale - np.sqrt(3.0), (hi + 0.5) * scale - np.sqrt(3.0)
 
 
 def _scatterers(p: jax.Array, seed: jax.Array, spacing: float) -> tuple[jax.Array, jax.Array]:
@@ -178,7 +187,7 @@ def _scatterers(p: jax.Array, seed: jax.Array, spacing: float) -> tuple[jax.Arra
     for corner in np.ndindex(2, 2, 2):
         off = jnp.asarray(corner, dtype=jnp.int32)
         wgt = jnp.prod(jnp.where(off == 1, t, 1.0 - t), axis=-1)
-        ga, gb = _lattice_gauss(g0 + off, seed)
+        ga, gb = _lattice_pair(g0 + off, seed)
         a, b = a + wgt * ga, b + wgt * gb
     return a, b
 
@@ -190,10 +199,19 @@ def _gauss_kernel(sigma_px: float) -> np.ndarray:
     return (k / k.sum()).astype(np.float32)
 
 
+def _shift_sum(x: jax.Array, k: np.ndarray, axis: int) -> jax.Array:
+    """'Same' correlation of ``x`` with the symmetric taps ``k`` along ``axis`` (zero padding)."""
+    half = len(k) // 2
+    pad = [(0, 0)] * x.ndim
+    pad[axis] = (half, half)
+    xp = jnp.pad(x, pad)
+    n = x.shape[axis]
+    return sum(float(w) * jax.lax.slice_in_dim(xp, i, i + n, axis=axis) for i, w in enumerate(k))
+
+
 def _blur(x: jax.Array, k_axial: np.ndarray, k_lateral: np.ndarray) -> jax.Array:
-    """Separable 'same' convolution of an (H, W) image (axis 0 axial, axis 1 lateral)."""
-    x = jax.vmap(lambda col: jnp.convolve(col, k_axial, mode="same"), in_axes=1, out_axes=1)(x)
-    return jax.vmap(lambda row: jnp.convolve(row, k_lateral, mode="same"))(x)
+    """Separable Gaussian PSF on an (H, W) image (axis 0 axial, axis 1 lateral)."""
+    return _shift_sum(_shift_sum(x, k_axial, 0), k_lateral, 1)
 
 
 def _segment_in_ellipsoid(f: jax.Array, p: jax.Array) -> jax.Array:
@@ -218,8 +236,10 @@ def _z_overlap(z_from: jax.Array, z_to: jax.Array, lo, hi) -> jax.Array:
     return jnp.where(span > 1e-9, inter / jnp.maximum(span, 1e-9), inside.astype(jnp.float32))
 
 
-def render(phantom: Phantom, state: ContactState, config: ImagingConfig = ImagingConfig()) -> Rendered:
-    """B-mode image, mask and ground-truth quality of one settled probe (see the module docstring)."""
+def render(
+    phantom: Phantom, state: ContactState, config: ImagingConfig = ImagingConfig()
+) -> Rendered:
+    """B-mode image, mask and ground-truth quality of one settled probe (see module docstring)."""
     u_np, w_np = config.grid()
     h, w = config.image_size
     uu, ww = (jnp.asarray(a, jnp.float32) for a in np.meshgrid(u_np, w_np))
@@ -252,8 +272,16 @@ def render(phantom: Phantom, state: ContactState, config: ImagingConfig = Imagin
     l_air = seg * _z_overlap(z_face, z_pt, 0.0, jnp.inf)
     l_gel = jnp.maximum(seg - l_bladder - l_layer - l_air, 0.0)
     fmhz = config.frequency_mhz
-    loss_db = 2 * fmhz * 100 * (phantom.gel_attenuation * l_gel + phantom.layer_attenuation * l_layer
-                                + URINE_ATTENUATION * l_bladder)
+    loss_db = (
+        2
+        * fmhz
+        * 100
+        * (
+            phantom.gel_attenuation * l_gel
+            + phantom.layer_attenuation * l_layer
+            + URINE_ATTENUATION * l_bladder
+        )
+    )
     tgc_db = 2 * fmhz * 100 * config.tgc_attenuation * seg
 
     # Tissue echogenicity and Rayleigh speckle fixed in the phantom frame.
@@ -264,7 +292,8 @@ def render(phantom: Phantom, state: ContactState, config: ImagingConfig = Imagin
     dx_ax = float(w_np[1] - w_np[0])
     ka = _gauss_kernel(config.psf_axial / dx_ax)
     kl = _gauss_kernel(config.psf_lateral / dx_lat)
-    sa, sbb = _scatterers(pts, phantom.speckle_seed, config.speckle_spacing)
+    seed = _fmix(phantom.speckle_seed + jnp.uint32(0x9E3779B9))
+    sa, sbb = _scatterers(pts, seed, config.speckle_spacing)
     sa, sbb = _blur(sa, ka, kl), _blur(sbb, ka, kl)
     # Var of a trilinear blend of iid N(0,1) averages (2/3)^3; the PSF scales it by Σk².
     var = (2.0 / 3.0) ** 3 * float(np.sum(ka**2) * np.sum(kl**2))
@@ -275,7 +304,12 @@ def render(phantom: Phantom, state: ContactState, config: ImagingConfig = Imagin
     cos_inc = jnp.abs(jnp.sum(normal * ray, -1))
     oblique = jnp.abs(normal @ elev)
     sigma_wall = WALL_SIGMA + config.slice_thickness * oblique
-    wall = WALL_ECHO * cos_inc**2 * (WALL_SIGMA / sigma_wall) * jnp.exp(-0.5 * (dist / sigma_wall) ** 2)
+    wall = (
+        WALL_ECHO
+        * cos_inc**2
+        * (WALL_SIGMA / sigma_wall)
+        * jnp.exp(-0.5 * (dist / sigma_wall) ** 2)
+    )
     wall = wall * (0.6 + 0.4 * jnp.abs(speckle - 0.5))  # a speckled, not painted, wall
     dz_layer = z_pt + phantom.layer_thickness
     layer_line = jnp.where(
@@ -287,8 +321,12 @@ def render(phantom: Phantom, state: ContactState, config: ImagingConfig = Imagin
 
     # Coupling of each scan line (element at angle θ) and the force gate.
     gate = jax.nn.sigmoid((state.force - phantom.min_force) / FORCE_GATE_SOFTNESS)
-    cpl = coupling(state.apex, state.rot, th) * gate
-    reverb = sum(0.9 * 0.55**n * jnp.exp(-0.5 * ((seg - n * 3.5e-3) / 4e-4) ** 2) for n in range(1, 5))
+    # Coupling depends on θ only: tabulate it on a fine θ grid, then interpolate per pixel.
+    th_grid = jnp.linspace(-config.fan_half_angle, config.fan_half_angle, 129)
+    cpl = jnp.interp(th, th_grid, coupling(state.apex, state.rot, th_grid)) * gate
+    reverb = sum(
+        0.9 * 0.55**n * jnp.exp(-0.5 * ((seg - n * 3.5e-3) / 4e-4) ** 2) for n in range(1, 5)
+    )
     amp = cpl * (echo * speckle + wall + layer_line + lens) * 10 ** ((tgc_db - loss_db) / 20)
     amp = amp + (1 - cpl) * reverb * (0.5 + 0.5 * speckle) + 1e-3 * speckle
     img = jnp.clip((20 * jnp.log10(amp + 1e-6) + config.gain_db) / config.dynamic_range_db, 0, 1)
@@ -300,7 +338,7 @@ def render(phantom: Phantom, state: ContactState, config: ImagingConfig = Imagin
     a_ref = jnp.pi * jnp.maximum(axes[0], axes[1]) * axes[2]
     visible = jnp.clip(jnp.sum(mask * cpl) * px_area / a_ref, 0.0, 1.0)
     msum = jnp.sum(mask)
-    # Centring: polar angle of the bladder centroid seen from the apex (x and in-plane tilt move it).
+    # Centring: polar angle of the bladder centroid seen from the apex (x and pitch move it).
     u_c = jnp.sum(mask * uu) / jnp.maximum(msum, 1.0)
     w_c = jnp.sum(mask * ww) / jnp.maximum(msum, 1.0)
     theta_c = jnp.arctan2(u_c, w_c)
@@ -309,12 +347,29 @@ def render(phantom: Phantom, state: ContactState, config: ImagingConfig = Imagin
     nb = jnp.sum(band)
     sharp_px = 1.0 / (1.0 + Q_SHARPNESS_GAIN * oblique)
     sharpness = jnp.where(nb > 0, jnp.sum(jnp.where(band, sharp_px, 0.0)) / jnp.maximum(nb, 1), 0.0)
-    contact = jnp.mean(coupling(state.apex, state.rot, jnp.linspace(-config.fan_half_angle,
-                                                                      config.fan_half_angle, 32)))
+    contact = jnp.mean(
+        coupling(
+            state.apex, state.rot, jnp.linspace(-config.fan_half_angle, config.fan_half_angle, 32)
+        )
+    )
     coupled = state.force >= phantom.min_force
-    quality = (_smoothstep(visible, *Q_VISIBLE) * centring * _smoothstep(sharpness, *Q_SHARPNESS)
-               * _smoothstep(contact, *Q_CONTACT))
+    quality = (
+        _smoothstep(visible, *Q_VISIBLE)
+        * centring
+        * _smoothstep(sharpness, *Q_SHARPNESS)
+        * _smoothstep(contact, *Q_CONTACT)
+    )
     quality = jnp.where(coupled, jnp.clip(quality, 0.0, 1.0), 0.0).astype(jnp.float32)
     del h, w
-    return Rendered(img, mask, quality, grade_of(quality, coupled), visible, centring, sharpness,
-                    theta_c, contact, coupled)
+    return Rendered(
+        img,
+        mask,
+        quality,
+        grade_of(quality, coupled),
+        visible,
+        centring,
+        sharpness,
+        theta_c,
+        contact,
+        coupled,
+    )
