@@ -1,7 +1,7 @@
 """Benchmark: settle + render N poses with ``jaxus.phantom.scan`` (vmapped), compile vs run time.
 
     python experiments/bench_phantom.py --n 64 --repeats 5            # 2-core CPU target: <= 2 s
-    python experiments/bench_phantom.py --n 8192 --out bench.json     # H100 target: <= 1 s
+    python experiments/bench_phantom.py --n 8192 --chunk 2048 --out bench.json   # H100: <= 1 s
 
 Compile time is the first call (trace + XLA compile + one run) minus nothing else; run time is the
 median of ``--repeats`` further calls on fresh poses of the same shape, each ended by
@@ -34,6 +34,7 @@ def main(argv=None) -> int:
     ap.add_argument("--phantom", default="P0", choices=sorted(PHANTOMS))
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--chunk", type=int, default=0, help="lax.map block size (0: all at once)")
     ap.add_argument("--out", help="write results as JSON here")
     args = ap.parse_args(argv)
 
@@ -43,14 +44,15 @@ def main(argv=None) -> int:
     poses = [space.latin_hypercube(k, args.n) for k in keys]
 
     t0 = time.perf_counter()
-    out = scan_batch(ph, poses[0], cfg)
+    chunk = args.chunk or None
+    out = scan_batch(ph, poses[0], cfg, chunk)
     jax.block_until_ready(out)
     compile_s = time.perf_counter() - t0
 
     runs = []
     for p in poses[1:]:
         t0 = time.perf_counter()
-        out = scan_batch(ph, p, cfg)
+        out = scan_batch(ph, p, cfg, chunk)
         jax.block_until_ready(out)
         runs.append(time.perf_counter() - t0)
     force_err = float(jnp.max(jnp.abs(out.force - poses[-1][:, 2]) / poses[-1][:, 2]))
@@ -60,6 +62,7 @@ def main(argv=None) -> int:
         "physics_steps": args.steps,
         "timestep": cfg.timestep,
         "phantom": args.phantom,
+        "chunk": chunk,
         "compile_plus_first_run_s": compile_s,
         "run_s_median": float(np.median(runs)),
         "run_s_all": runs,

@@ -109,7 +109,23 @@ def scan(phantom: Phantom, pose: jax.Array, config: ScanConfig = ScanConfig()) -
     )
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
-def scan_batch(phantom: Phantom, poses: jax.Array, config: ScanConfig = ScanConfig()) -> Scan:
-    """``vmap(scan)`` over poses ``(n, 6)`` on one phantom; fields gain a leading (n,) axis."""
-    return jax.vmap(lambda p: scan(phantom, p, config))(poses)
+@functools.partial(jax.jit, static_argnames=("config", "chunk"))
+def scan_batch(
+    phantom: Phantom, poses: jax.Array, config: ScanConfig = ScanConfig(), chunk: int | None = None
+) -> Scan:
+    """``vmap(scan)`` over poses ``(n, 6)`` on one phantom; fields gain a leading (n,) axis.
+
+    ``chunk`` bounds memory for large ``n``: the poses are processed as ``lax.map`` over blocks of
+    ``chunk`` vmapped poses (``n`` must be a multiple of ``chunk``).
+    """
+    poses = jnp.asarray(poses)
+    if poses.ndim != 2 or poses.shape[-1] != 6:
+        raise ValueError(f"scan_batch takes poses of shape (n, 6), got {poses.shape}")
+    one = jax.vmap(lambda p: scan(phantom, p, config))
+    n = poses.shape[0]
+    if chunk is None or chunk >= n:
+        return one(poses)
+    if n % chunk:
+        raise ValueError(f"n = {n} poses is not a multiple of chunk = {chunk}")
+    out = jax.lax.map(one, poses.reshape(n // chunk, chunk, 6))
+    return jax.tree_util.tree_map(lambda a: a.reshape(n, *a.shape[2:]), out)
