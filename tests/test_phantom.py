@@ -20,6 +20,7 @@ from jaxus.phantom import (
     PHANTOMS,
     Phantom,
     ScanConfig,
+    dataset,
     fan_mask,
     make_phantom,
     scan,
@@ -223,8 +224,15 @@ def test_assign_splits_is_stratified():
     np.testing.assert_array_equal(split, assign_splits(grades, 229, seed=0))
 
 
-def test_dataset_writer_round_trips(tmp_path):
+def test_dataset_writer_round_trips(tmp_path, monkeypatch):
     cv2 = pytest.importorskip("cv2")
+
+    # Reuse this file's compiled batch program (same config and batch shape) to save a compile.
+    def stacked_scan_batch(ph, poses, config):
+        assert config == CFG and poses.shape == (BATCH, 6)
+        return _scan_stacked(stack_phantoms([ph] * BATCH), poses)
+
+    monkeypatch.setattr(dataset, "scan_batch", stacked_scan_batch)
     recs = sample_balanced(
         jax.random.key(1), 10, ("P0", "P1"), CFG, screen_size=48, batch=BATCH, render_batch=BATCH
     )
