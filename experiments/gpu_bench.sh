@@ -4,7 +4,8 @@
 # parallel on cores the GPU jobs do not use.
 # Usage on the device machine (after installing .whl): bash experiments/gpu_bench.sh "$OUT"
 set -u
-out=${1:?output dir}
+final=${1:?output dir}
+out=$(mktemp -d)  # many small files; they go back to $final as one tarball (the device returns <= 8 files)
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/machine.txt" 2>&1
 lscpu | grep -E "Model name|^CPU\(s\)" >> "$out/machine.txt"
@@ -22,3 +23,4 @@ g 150 python experiments/bench_phantom.py --n 8192 --chunk 2048 --repeats 5 --ou
 g 150 python experiments/bench_iqe.py --batch 256 --iters 20 --out "$out/gpu_iqe.json" 2>&1 | tee "$out/gpu_iqe.log"
 wait
 tail -n 5 "$out"/cpu2_*.log
+tar -czf "$final/bench.tar.gz" -C "$out" .
