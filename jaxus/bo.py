@@ -16,7 +16,7 @@ of runs is one compiled call. On a real robot the host loop calls jit-compiled `
 
 Chosen where the paper is silent (all fields of :class:`BOConfig`): 5 initial LHS points; the GP on
 unit-cube poses with standardised targets; hyperparameters refit every step from the last fit and
-from one fixed restart; EI maximised by 512 LHS candidates + 8 × 30 projected Adam steps.
+from two fixed restarts; EI maximised by 512 uniform candidates + 8 × 30 projected Adam steps.
 """
 
 from __future__ import annotations
@@ -76,6 +76,10 @@ class BOConfig:
             raise ValueError("kernel='deep' needs deep_kernel_params (see jaxus.deep_kernel.train)")
         if self.n_init < 1 or self.n_steps < 0:
             raise ValueError(f"need n_init >= 1 and n_steps >= 0, got {self.n_init}, {self.n_steps}")
+        if self.dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        if self.dtype == "float64" and jax.dtypes.canonicalize_dtype(jnp.float64) != jnp.float64:
+            raise ValueError("dtype='float64' needs 64-bit JAX: use `with jax.enable_x64(True):`")
         if len(self.low) != len(self.high) or not np.all(np.less(self.low, self.high)):
             raise ValueError(f"need low < high elementwise, got {self.low}, {self.high}")
 
@@ -118,6 +122,9 @@ class Trace(NamedTuple):
       best_so_far: (n_total,) running maximum of the finite qualities (-inf before the first).
       params: GP hyperparameters fitted before each BO step, leaves (n_steps,).
       n_nonfinite: number of non-finite qualities (kept out of the GP).
+      n_degenerate_fits: BO steps whose GP fit looked degenerate (``gp.is_degenerate``): the
+        length-scale collapsed or noise swallowed the signal; EI then still runs, but look here
+        before trusting a run.
     """
 
     poses: jax.Array
@@ -125,6 +132,7 @@ class Trace(NamedTuple):
     best_so_far: jax.Array
     params: gp.GPParams
     n_nonfinite: jax.Array
+    n_degenerate_fits: jax.Array
 
 
 def _dtype(config: BOConfig):
@@ -286,4 +294,5 @@ def run(key: jax.Array, objective: Callable[[jax.Array], jax.Array], config: BOC
         best_so_far=jax.lax.cummax(finite),
         params=params,
         n_nonfinite=state.n_nonfinite,
+        n_degenerate_fits=jnp.sum(gp.is_degenerate(params, config.fit)).astype(jnp.int32),
     )

@@ -79,8 +79,10 @@ class TrainConfig(NamedTuple):
 
 class TrainResult(NamedTuple):
     """``params`` (the best on the held-out split) and the learning curve, one entry per epoch:
-    ``train_loss``, ``val_loss`` (MSE) and ``best_epoch``; epochs after early stopping repeat the
-    last value (the loop has fixed length)."""
+    ``train_loss``, ``val_loss`` (MSE) and ``best_epoch``. The loop has fixed length: after early
+    stopping (``stopped_epoch``) the parameters are frozen, so ``val_loss`` stays flat and the
+    remaining ``train_loss`` entries are those of discarded updates; read the curve up to
+    ``stopped_epoch``."""
 
     params: dict
     train_loss: np.ndarray

@@ -6,6 +6,7 @@ elementwise and pure, so it works under ``jit``/``vmap``/``grad`` in float32 and
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import jax
@@ -15,7 +16,7 @@ from jax.scipy.special import log_ndtr, ndtr
 
 __all__ = ["expected_improvement", "log_expected_improvement", "maximize"]
 
-_LOG_SQRT_2PI = 0.5 * jnp.log(2.0 * jnp.pi)
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)  # a Python float: keeps the caller's dtype
 _ASYMPTOTIC_BELOW = -10.0  # where the asymptotic series of log h takes over (see _log_h)
 
 

@@ -41,6 +41,7 @@ __all__ = [
     "posterior",
     "log_marginal_likelihood",
     "fit",
+    "is_degenerate",
     "default_jitter",
     "tri_inv",
 ]
@@ -296,12 +297,24 @@ class FitConfig(NamedTuple):
     noise from swallowing the signal.
     """
 
-    lengthscale: tuple[float, float] = (0.01, 10.0)
+    lengthscale: tuple[float, float] = (0.05, 10.0)
     signal_var: tuple[float, float] = (0.05, 20.0)
-    noise_var: tuple[float, float] = (1e-4, 1.0)
+    noise_var: tuple[float, float] = (1e-4, 0.5)
     num_iters: int = 10
     memory_size: int = 5
     max_backtracking_steps: int = 12
+
+
+def is_degenerate(params: GPParams, config: FitConfig = FitConfig()) -> jax.Array:
+    """True where a fit looks degenerate: the length-scale at its lower bound (collapsed onto the
+    data), the noise at its upper bound, or noise variance above signal variance (noise swallowing
+    the signal). Bounds count as hit within 1 %. Works on batched params; ``bo.run`` counts it."""
+    ls, nv = jnp.exp(params.log_lengthscale), jnp.exp(params.log_noise_var)
+    return (
+        (ls <= 1.01 * config.lengthscale[0])
+        | (nv >= 0.99 * config.noise_var[1])
+        | (params.log_noise_var > params.log_signal_var)
+    )
 
 
 def _bounds(cfg: FitConfig, dtype) -> tuple[jax.Array, jax.Array]:
@@ -326,7 +339,8 @@ def _lbfgs_from(loss: Callable, u0: jax.Array, cfg: FitConfig) -> tuple[jax.Arra
     """``cfg.num_iters`` guarded L-BFGS steps on ``loss(u)`` from ``u0``; returns (u, loss).
 
     Every step is guarded: a step whose parameters, loss or gradient is not finite, or that does not
-    decrease the loss, is rejected, the last good point is kept and the curvature memory is reset.
+    decrease the loss, is rejected, the last good point is kept, the curvature memory is reset and
+    the next step is damped (×0.25 per consecutive rejection).
     The line search is a bounded backtracking one, so the loop length is fixed under ``vmap``.
     """
     opt = optax.lbfgs(
@@ -346,19 +360,22 @@ def _lbfgs_from(loss: Callable, u0: jax.Array, cfg: FitConfig) -> tuple[jax.Arra
         return v, jnp.where(jnp.isfinite(g), g, 0.0)
 
     def body(_, carry):
-        u, value, grad, opt_state = carry
+        u, value, grad, opt_state, damping = carry
         updates, new_state = opt.update(
             grad, opt_state, u, value=value, grad=grad, value_fn=safe_loss
         )
-        new_u = optax.apply_updates(u, updates)
+        new_u = u + damping * updates
         new_v, new_g = finite_grad(new_u)
         ok = jnp.all(jnp.isfinite(new_u)) & (new_v < big) & (new_v <= value)
         keep = lambda a, b: jnp.where(ok, a, b)  # noqa: E731
         opt_state = jax.tree.map(keep, new_state, opt.init(u))
-        return keep(new_u, u), keep(new_v, value), keep(new_g, grad), opt_state
+        # after a rejection the same state would propose the same step: shrink it instead
+        damping = jnp.where(ok, 1.0, 0.25 * damping).astype(damping.dtype)
+        return keep(new_u, u), keep(new_v, value), keep(new_g, grad), opt_state, damping
 
     v0, g0 = finite_grad(u0)
-    u, v, _, _ = jax.lax.fori_loop(0, cfg.num_iters, body, (u0, v0, g0, opt.init(u0)))
+    init = (u0, v0, g0, opt.init(u0), jnp.ones((), u0.dtype))
+    u, v, _, _, _ = jax.lax.fori_loop(0, cfg.num_iters, body, init)
     return u, v
 
 

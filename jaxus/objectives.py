@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxus import space
 
 __all__ = ["hartmann6", "hartmann6_quality", "HARTMANN6_MAX", "HARTMANN6_ARGMAX"]
 
-_ALPHA = jnp.array([1.0, 1.2, 3.0, 3.2])
-_A = jnp.array(
+_ALPHA = np.array([1.0, 1.2, 3.0, 3.2])
+_A = np.array(
     [
         [10.0, 3.0, 17.0, 3.5, 1.7, 8.0],
         [0.05, 10.0, 17.0, 0.1, 8.0, 14.0],
@@ -23,7 +24,7 @@ _A = jnp.array(
         [17.0, 8.0, 0.05, 10.0, 0.1, 14.0],
     ]
 )
-_P = 1e-4 * jnp.array(
+_P = 1e-4 * np.array(
     [
         [1312, 1696, 5569, 124, 8283, 5886],
         [2329, 4135, 8307, 3736, 1004, 9991],
@@ -38,8 +39,8 @@ HARTMANN6_ARGMAX = (0.20169, 0.150011, 0.476874, 0.275332, 0.311652, 0.6573)
 def hartmann6(u: jax.Array) -> jax.Array:
     """H(u) = Σ_i α_i exp(−Σ_j A_ij (u_j − P_ij)²) for u (6,) in [0, 1]⁶ (to be maximised)."""
     u = jnp.asarray(u)
-    inner = jnp.sum(_A.astype(u.dtype) * jnp.square(u - _P.astype(u.dtype)), axis=-1)
-    return jnp.sum(_ALPHA.astype(u.dtype) * jnp.exp(-inner), axis=-1)
+    inner = jnp.sum(jnp.asarray(_A, u.dtype) * jnp.square(u - jnp.asarray(_P, u.dtype)), axis=-1)
+    return jnp.sum(jnp.asarray(_ALPHA, u.dtype) * jnp.exp(-inner), axis=-1)
 
 
 def hartmann6_quality(pose: jax.Array) -> jax.Array:

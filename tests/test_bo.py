@@ -26,6 +26,7 @@ def test_trace_shapes_and_bounds(hartmann_traces):
     assert bool(jnp.all(space.contains(tr.poses)))
     np.testing.assert_allclose(tr.best_so_far, jax.lax.cummax(tr.qualities, axis=1))
     assert tr.params.log_lengthscale.shape == (RUNS, SMALL.n_steps)
+    assert np.all(np.asarray(tr.n_degenerate_fits) <= SMALL.n_steps)
     # the recorded qualities are the objective at the recorded poses
     again = jax.vmap(jax.vmap(objectives.hartmann6_quality))(tr.poses)
     np.testing.assert_allclose(again, tr.qualities, rtol=1e-5)
@@ -86,7 +87,9 @@ def _host_loop_matches_run():
 
 
 def test_nonfinite_qualities_never_enter_the_gp():
-    """64 vmapped runs on an objective that returns NaN/inf on part of the box."""
+    """64 vmapped runs on an objective that returns NaN/inf on part of the box: every fit, pose and
+    best-so-far stays finite and every non-finite value is counted. (That masked NaNs change
+    nothing in the GP itself is tested in test_gp.py, where the padding is NaN.)"""
 
     def flaky(pose):
         q = objectives.hartmann6_quality(pose)
@@ -148,7 +151,9 @@ def test_deep_kernel_end_to_end():
     tr = jax.jit(jax.vmap(lambda k: bo.run(k, objectives.hartmann6_quality, cfg)))(keys)
     assert np.all(np.isfinite(np.asarray(tr.qualities)))
     assert bool(jnp.all(space.contains(tr.poses)))
-    # the DK-guided steps find better poses than the LHS design on average
-    design_best = np.asarray(tr.qualities[:, : cfg.n_init].max(1))
-    assert np.asarray(tr.best_so_far[:, -1]).mean() > design_best.mean()
+    # with a budget of 13 evaluations the DK beats random search with the same budget clearly
+    rand = jax.vmap(lambda k: jax.vmap(objectives.hartmann6_quality)(space.uniform(k, cfg.n_total)))(
+        jax.random.split(jax.random.PRNGKey(98), 200)
+    )
+    assert np.asarray(tr.best_so_far[:, -1]).mean() > float(rand.max(axis=1).mean()) + 0.1
     assert gp.GPParams is type(tr.params)

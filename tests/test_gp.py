@@ -55,9 +55,18 @@ def test_posterior_variance_bounds(h, n):
         data = _data(seed, n, n_max=N_MAX)
         xs = jnp.asarray(np.random.default_rng(seed + 1).uniform(-0.5, 1.5, size=(20, 3)))
         mean, var = posterior(_params(ls, sv, nv), data, xs)
-        assert np.all(np.isfinite(mean))
-        assert float(var.min()) >= 0.0
-        assert float(var.max()) <= sv * (1 + 1e-9)
+        # independent NumPy reference (explicit inverse of the unpadded Gram matrix), unclipped
+        m = np.asarray(data.mask)
+        x, y, q = np.asarray(data.x)[m], np.asarray(data.y)[m], np.asarray(xs)
+
+        def k(a, b):
+            return sv * np.exp(-0.5 * ((a[:, None] - b[None]) ** 2).sum(-1) / ls**2)
+
+        kinv = np.linalg.inv(k(x, x) + nv * np.eye(len(x)))
+        ref_var = sv - np.einsum("ij,jk,ik->i", k(q, x), kinv, k(q, x))
+        assert_allclose(mean, k(q, x) @ kinv @ y, rtol=1e-6, atol=1e-8)
+        assert_allclose(var, ref_var, rtol=1e-6, atol=1e-8)
+        assert ref_var.min() >= -1e-9 and ref_var.max() <= sv * (1 + 1e-9)
 
 
 def test_mean_interpolates_as_noise_vanishes():
