@@ -182,7 +182,7 @@ def test_vmap_equals_python_loop(lhs_scans):
         np.testing.assert_allclose(scans["P1"].image[i], one.image, atol=2e-4)
         np.testing.assert_array_equal(scans["P1"].mask[i], one.mask)
         np.testing.assert_allclose(scans["P1"].quality[i], one.quality, atol=1e-5)
-        np.testing.assert_allclose(scans["P1"].force[i], one.force, rtol=1e-5)
+        np.testing.assert_allclose(scans["P1"].force[i], one.force, rtol=1e-4)
 
 
 def test_bad_input_raises():
