@@ -14,6 +14,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_demo(sub)
     _add_simulate_dataset(sub)
     _add_iqe(sub)
+    _add_study(sub)
     return parser
 
 
@@ -142,6 +143,45 @@ def _run_simulate_dataset(args) -> int:
     if args.preview:
         print("contact sheet:", contact_sheet(os.path.join(args.out, "contact_sheet.png"), phantoms,
                                               config))
+    return 0
+
+
+def _add_study(sub) -> None:
+    p = sub.add_parser(
+        "study",
+        help="the paper's study end to end (dataset, IQEs, DK, BO runs, report), cached by stage",
+    )
+    p.add_argument("--out", required=True, help="study directory (stages are cached inside)")
+    p.add_argument("--preset", choices=["quick", "paper"], default="quick",
+                   help="quick: CPU, small images and nets (default); paper: GPU, paper sizes")
+    p.add_argument("--runs", type=int, default=None, help="BO runs per cell (default: preset's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=None, help="BO steps per run (paper: 50)")
+    p.add_argument("--no-png", action="store_true", help="do not write the PNG dataset")
+    p.set_defaults(func=_run_study)
+
+
+def _run_study(args) -> int:
+    import json
+
+    from jaxus.study import preset, run_study
+
+    over = {"seed": args.seed}
+    if args.runs is not None:
+        over["runs"] = args.runs
+    if args.steps is not None:
+        over["n_steps"] = args.steps
+    if args.no_png:
+        over["write_png"] = False
+    config = preset(args.preset, **over)
+    result = run_study(args.out, config)
+    print("\nwall time per stage (s):")
+    for s, r in result.items():
+        print(f"  {s:>8}: {r['seconds']:7.1f}{'  (cached)' if r['cached'] else ''}")
+    summary = json.loads(open(f"{args.out}/summary.json").read())
+    for fb, e in summary["feedbacks"].items():
+        print(f"{fb}: DK {e['pct_more_hqr_dk_vs_rbf']}% more HQR samples than RBF")
+    print(f"report: {args.out}/report.md")
     return 0
 
 

@@ -1,0 +1,117 @@
+"""Study configuration: one frozen dataclass, two presets, and per-stage config hashing."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+
+__all__ = ["StudyConfig", "PRESETS", "preset", "config_hash"]
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyConfig:
+    """Everything a study depends on. Defaults are the paper-size study (``--preset paper``).
+
+    Attributes:
+      preset: name of the preset this config came from (recorded, not used).
+      seed: the root seed; every stage derives its key from it.
+      image_size: simulated image side (paper 224); also the IQE input side.
+      physics_steps, timestep: MJX settling (``ScanConfig``).
+      n_images, val_fraction, dataset_phantoms: the IQE dataset (paper: 2290 images, 229 val).
+      write_png: also write the PNG dataset (needs OpenCV; skipped with a note when missing).
+      classifier: overrides of the q_c classifier's ``ClassifierConfig`` (paper: RN50 + SSoP).
+      unet: overrides of the q_s U-Net's ``UNetConfig``.
+      channels: IQE input channels (3 = gray replicated, the USQNet default; 1 is cheaper).
+      iqe_epochs, iqe_batch: IQE training (USQNet: 100 epochs, batch 16).
+      qc_expectation: q_c from the expected grade instead of the argmax grade (paper: argmax).
+      dk_phantoms, dk_per_phantom: Deep-Kernel data (paper: 600 LHS poses on each of P0 and P1).
+      dk_hidden, dk_max_epochs, dk_patience: φ_D training.
+      phantoms, feedbacks, kernels: the study's cells (phantom × feedback × kernel).
+      runs: BO runs per cell (paper: 5).
+      n_steps, n_init, n_candidates, n_starts, ascent_steps: ``BOConfig`` (paper: 50 steps).
+      gt_chunk: poses per block when re-scanning the trace poses for the ground truth.
+    """
+
+    preset: str = "paper"
+    seed: int = 0
+    image_size: int = 224
+    physics_steps: int = 100
+    timestep: float = 0.004
+    n_images: int = 2290
+    val_fraction: float = 0.1
+    dataset_phantoms: tuple[str, ...] = ("P0", "P1", "P2")
+    write_png: bool = True
+    classifier: tuple[tuple[str, object], ...] = ()
+    unet: tuple[tuple[str, object], ...] = ()
+    channels: int = 3
+    iqe_epochs: int = 100
+    iqe_batch: int = 16
+    qc_expectation: bool = False
+    dk_phantoms: tuple[str, ...] = ("P0", "P1")
+    dk_per_phantom: int = 600
+    dk_hidden: tuple[int, ...] = (400, 300)
+    dk_max_epochs: int = 400
+    dk_patience: int = 40
+    phantoms: tuple[str, ...] = ("P0", "P1", "P2")
+    feedbacks: tuple[str, ...] = ("qc", "qs")
+    kernels: tuple[str, ...] = ("rbf", "deep")
+    runs: int = 5
+    n_steps: int = 50
+    n_init: int = 5
+    n_candidates: int = 512
+    n_starts: int = 8
+    ascent_steps: int = 30
+    gt_chunk: int = 256
+
+    def __post_init__(self):
+        bad = set(self.feedbacks) - {"qc", "qs"}
+        if bad:
+            raise ValueError(f"unknown feedback(s) {sorted(bad)}; use qc, qs")
+        bad = set(self.kernels) - {"rbf", "deep"}
+        if bad:
+            raise ValueError(f"unknown kernel(s) {sorted(bad)}; use rbf, deep")
+        if self.runs < 1 or self.n_steps < 1 or self.n_init < 1:
+            raise ValueError("need runs, n_steps, n_init >= 1")
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+
+PRESETS: dict[str, StudyConfig] = {
+    # CPU, <= 10 minutes on a 2-core machine: 32-px images, ~300 images, tiny networks.
+    "quick": StudyConfig(
+        preset="quick",
+        image_size=32,
+        physics_steps=60,
+        timestep=0.006,
+        n_images=300,
+        classifier=(("stage_sizes", (1, 1)), ("width", 8), ("ssop_channels", 16), ("ssop_grid", 4)),
+        unet=(("width", 8), ("depth", 2)),
+        channels=1,
+        iqe_epochs=12,
+        iqe_batch=32,
+        dk_hidden=(400, 300),
+        dk_max_epochs=200,
+        dk_patience=30,
+        runs=3,
+        n_candidates=256,
+        n_starts=4,
+        ascent_steps=20,
+    ),
+    # GPU, the paper's sizes: 224 px, 2290 images, RN50 + SSoP and a U-Net, 5 runs per cell.
+    "paper": StudyConfig(preset="paper"),
+}
+
+
+def preset(name: str, **overrides) -> StudyConfig:
+    """The named preset with ``overrides`` applied (``preset("quick", runs=10)``)."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; use one of {sorted(PRESETS)}")
+    return dataclasses.replace(PRESETS[name], **overrides)
+
+
+def config_hash(d: dict) -> str:
+    """Short SHA-256 of a JSON-serialisable dict (sorted keys): names a stage's directory."""
+    blob = json.dumps(d, sort_keys=True, default=str).encode()
+    return hashlib.sha256(blob).hexdigest()[:10]

@@ -1,0 +1,341 @@
+"""The study as cached stages: dataset → iqe → dkdata → dk → bo → report.
+
+Each stage writes into ``OUT/<stage>-<hash>/`` where the hash covers the stage's own settings and
+the hashes of the stages it reads; ``config.json`` (those settings) is written first and
+``DONE`` (timing) last. A stage whose ``DONE`` exists is skipped, so a rerun of an interrupted
+study resumes at the first unfinished stage, and changing a setting recomputes only the stages
+that depend on it. This module is the thin shell (files, progress bars, clocks) around the pure
+core in ``jaxus.study.loop`` / ``jaxus.study.report``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxus.study.config import StudyConfig, config_hash
+
+__all__ = ["STAGES", "STAGE_FIELDS", "stage_dirs", "run_study", "scan_config", "bo_config"]
+
+STAGES = ("dataset", "iqe", "dkdata", "dk", "bo", "report")
+# the StudyConfig fields each stage depends on (besides its upstream stages)
+STAGE_FIELDS = {
+    "dataset": ("seed", "image_size", "physics_steps", "timestep", "n_images", "val_fraction",
+                "dataset_phantoms", "write_png"),
+    "iqe": ("seed", "classifier", "unet", "channels", "iqe_epochs", "iqe_batch"),
+    "dkdata": ("seed", "dk_phantoms", "dk_per_phantom", "qc_expectation", "physics_steps",
+               "timestep", "image_size"),
+    "dk": ("seed", "dk_hidden", "dk_max_epochs", "dk_patience", "feedbacks"),
+    "bo": ("seed", "phantoms", "feedbacks", "kernels", "runs", "n_steps", "n_init", "n_candidates",
+           "n_starts", "ascent_steps", "qc_expectation", "physics_steps", "timestep", "image_size",
+           "gt_chunk"),
+    "report": ("preset",),
+}
+UPSTREAM = {"dataset": (), "iqe": ("dataset",), "dkdata": ("iqe",), "dk": ("dkdata",),
+            "bo": ("iqe", "dk"), "report": ("bo", "dkdata", "dk")}
+_SEED_OFFSET = {s: i for i, s in enumerate(STAGES)}
+
+
+def stage_dirs(config: StudyConfig) -> dict[str, tuple[str, dict]]:
+    """``{stage: (dirname, stage config)}``; the hash chains through the upstream stages."""
+    full = config.to_dict()
+    out: dict[str, tuple[str, dict]] = {}
+    for s in STAGES:
+        d = {k: full[k] for k in STAGE_FIELDS[s]}
+        d["upstream"] = {u: out[u][0] for u in UPSTREAM[s]}
+        out[s] = (f"{s}-{config_hash(d)}", d)
+    return out
+
+
+def scan_config(config: StudyConfig):
+    from jaxus.phantom import ScanConfig
+
+    return ScanConfig(image_size=(config.image_size, config.image_size),
+                      physics_steps=config.physics_steps, timestep=config.timestep)
+
+
+def bo_config(config: StudyConfig):
+    from jaxus import bo
+
+    return bo.BOConfig(n_steps=config.n_steps, n_init=config.n_init,
+                       n_candidates=config.n_candidates, n_starts=config.n_starts,
+                       ascent_steps=config.ascent_steps)
+
+
+def _key(config: StudyConfig, stage: str):
+    return jax.random.fold_in(jax.random.PRNGKey(config.seed), _SEED_OFFSET[stage])
+
+
+def _machine() -> dict:
+    return {"platform": platform.platform(), "python": platform.python_version(),
+            "jax": jax.__version__, "devices": [str(d) for d in jax.devices()]}
+
+
+# ----------------------------------------------------------------------------------------------
+# stages: fn(config, dir, inputs: {upstream stage: its dir}, log) -> None, writing into dir
+
+
+def stage_dataset(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None:
+    """Balanced simulated dataset in memory (``dataset.npz``); PNG layout too when cv2 exists."""
+    from tqdm import tqdm
+
+    from jaxus.phantom.dataset import assign_splits, sample_balanced
+
+    bar = tqdm(total=config.n_images, desc="dataset", unit="img")
+
+    def progress(b, counts, quota):
+        bar.n = int(np.minimum(counts, quota).sum())
+        bar.refresh()
+
+    records = sample_balanced(_key(config, "dataset"), config.n_images, config.dataset_phantoms,
+                              scan_config(config), progress=progress)
+    bar.close()
+    n_val = round(config.n_images * config.val_fraction)
+    grades = np.array([r.grade for r in records], np.int32)
+    split = assign_splits(grades, n_val, config.seed).astype(str)
+    np.savez_compressed(
+        d / "dataset.npz",
+        images=np.stack([r.image for r in records]),
+        masks=(np.stack([r.mask for r in records]) > 127).astype(np.uint8),
+        grades=grades, split=split,
+        quality=np.array([r.quality for r in records], np.float32),
+        force=np.array([r.force for r in records], np.float32),
+        poses=np.stack([r.pose for r in records]).astype(np.float32),
+        phantom=np.array([r.phantom for r in records]),
+    )
+    if config.write_png:
+        try:
+            import cv2  # noqa: F401
+        except ImportError:
+            log("dataset: OpenCV missing; PNG dataset skipped (dataset.npz has everything)")
+        else:
+            from jaxus.phantom.dataset import write_dataset
+
+            write_dataset(str(d / "png"), records, n_val=n_val, seed=config.seed)
+
+
+def _load_dataset(d: Path):
+    from jaxus.iqe_flax.data import Arrays
+
+    z = np.load(d / "dataset.npz")
+    ids = np.array([f"{i:06d}" for i in range(len(z["grades"]))])
+    return Arrays(z["images"], z["grades"], z["masks"], ids, z["split"]), z
+
+
+def _iqe_overrides(config: StudyConfig, kind: str) -> dict:
+    from jaxus.iqe_flax.transforms import InputConfig
+
+    inp = (InputConfig(size=config.image_size) if config.channels == 3 else
+           InputConfig(size=config.image_size, channels=1, mean=(0.449,), std=(0.226,)))
+    over = dict(config.unet if kind == "unet" else config.classifier)
+    over = {k: tuple(v) if isinstance(v, list) else v for k, v in over.items()}
+    return {**over, "input": inp}
+
+
+def stage_iqe(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None:
+    """Train the q_c classifier (RN+SSoP) and the q_s U-Net on the dataset's train split."""
+    from jaxus.iqe_flax import estimator, train
+
+    arrays, _ = _load_dataset(inputs["dataset"])
+    if np.any(arrays.split == "train"):
+        arrays = arrays.subset(np.flatnonzero(arrays.split == "train"))
+    for name, kind in (("qc", "classifier-ssop"), ("qs", "unet")):
+        over = _iqe_overrides(config, kind)
+        tover = dict(epochs=config.iqe_epochs, batch_size=config.iqe_batch, seed=config.seed)
+        if kind == "unet":
+            over["area_ref"] = train.reference_area(arrays.masks)
+            tcfg = train.default_train_config("unet", **tover)
+            targets = arrays.masks
+        else:
+            tcfg = train.default_train_config(kind, **tover)
+            targets = arrays.grades
+        cfg = estimator.default_config(kind, **over)
+        model = estimator.build_model(kind, cfg)
+        t0 = time.perf_counter()
+        variables, hist = train.fit(model, arrays.images, targets, tcfg,
+                                    ckpt_dir=d / f"{name}-checkpoint", desc=f"iqe {name} ({kind})")
+        estimator.save_estimator(d / name, kind, cfg, variables,
+                                 train_config=dataclasses.asdict(tcfg), history=hist,
+                                 n_images=len(arrays), seconds=time.perf_counter() - t0)
+        shutil.rmtree(d / f"{name}-checkpoint", ignore_errors=True)
+
+
+def _load_iqes(d: Path):
+    from jaxus.iqe_flax.estimator import load_estimator
+
+    mc, vc, _ = load_estimator(d / "qc")
+    ms, vs, _ = load_estimator(d / "qs")
+    return mc, ms, {"qc": vc, "qs": vs}
+
+
+def stage_dkdata(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None:
+    """LHS poses on the DK phantoms (paper: 600 on P0 + 600 on P1), scanned and IQE-scored."""
+    from tqdm import tqdm
+
+    from jaxus import space
+    from jaxus.iqe_flax.score import qc_apply, qc_with_force, qs_apply
+    from jaxus.phantom import PHANTOMS, scan_batch
+
+    mc, ms, variables = _load_iqes(inputs["iqe"])
+    sc = scan_config(config)
+
+    @jax.jit
+    def score(variables, images, force, f_min):
+        qc = jax.vmap(lambda im: qc_apply(mc, variables["qc"], im, config.qc_expectation))(images)
+        qs = jax.vmap(lambda im: qs_apply(ms, variables["qs"], im))(images)
+        return qc_with_force(qc, force, f_min), qc_with_force(qs, force, f_min)
+
+    key = _key(config, "dkdata")
+    out = {k: [] for k in ("poses", "phantom", "qc", "qs", "gt", "grade")}
+    chunk = 100 if config.dk_per_phantom % 100 == 0 else None
+    for i, name in enumerate(tqdm(config.dk_phantoms, desc="dkdata", unit="phantom")):
+        ph = PHANTOMS[name]
+        poses = space.latin_hypercube(jax.random.fold_in(key, i), config.dk_per_phantom)
+        s = scan_batch(ph, poses, sc, chunk=chunk)
+        qc, qs = score(variables, s.image, s.force, ph.min_force)
+        out["poses"].append(np.asarray(poses))
+        out["phantom"].append(np.full(len(poses), name))
+        out["qc"].append(np.asarray(qc))
+        out["qs"].append(np.asarray(qs))
+        out["gt"].append(np.asarray(s.quality))
+        out["grade"].append(np.asarray(s.grade))
+    np.savez(d / "dkdata.npz", **{k: np.concatenate(v) for k, v in out.items()})
+
+
+def stage_dk(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None:
+    """One φ_D per feedback, trained on that feedback's IQE scores of the DK data."""
+    from tqdm import tqdm
+
+    from jaxus import deep_kernel
+
+    z = np.load(inputs["dkdata"] / "dkdata.npz")
+    tcfg = deep_kernel.TrainConfig(hidden=tuple(config.dk_hidden), max_epochs=config.dk_max_epochs,
+                                   patience=config.dk_patience)
+    curves = {}
+    for i, fb in enumerate(tqdm(config.feedbacks, desc="dk", unit="feedback")):
+        res = deep_kernel.train(jax.random.fold_in(_key(config, "dk"), i), z["poses"], z[fb], tcfg)
+        deep_kernel.save(d / f"dk_{fb}.msgpack", res.params,
+                         {"feedback": fb, "best_epoch": res.best_epoch,
+                          "stopped_epoch": res.stopped_epoch,
+                          "best_val_mse": float(res.val_loss[res.best_epoch])})
+        curves[f"{fb}_train"] = res.train_loss
+        curves[f"{fb}_val"] = res.val_loss
+        curves[f"{fb}_best_epoch"] = np.array(res.best_epoch)
+        curves[f"{fb}_stopped_epoch"] = np.array(res.stopped_epoch)
+    np.savez(d / "curves.npz", **curves)
+
+
+def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None:
+    """All BO runs: one compiled program per kernel, vmapped over feedbacks × phantoms × runs."""
+    from tqdm import tqdm
+
+    from jaxus import deep_kernel
+    from jaxus.phantom import PHANTOMS, stack_phantoms
+    from jaxus.study.loop import make_closed_loop, make_ground_truth
+
+    mc, ms, variables = _load_iqes(inputs["iqe"])
+    dks = [deep_kernel.load(inputs["dk"] / f"dk_{fb}.msgpack") for fb in config.feedbacks]
+    dk_params = jax.tree.map(lambda *a: jnp.stack(a), *dks)
+    # the loop selects the estimator by index 0 = qc, 1 = qs; keep the configured feedback order
+    fbs = jnp.asarray([("qc", "qs").index(fb) for fb in config.feedbacks], jnp.int32)
+    phantoms = stack_phantoms([PHANTOMS[p] for p in config.phantoms])
+    F, P, R = len(config.feedbacks), len(config.phantoms), config.runs
+    # common random numbers: the same run keys (so the same initial design) for every kernel
+    keys = jax.random.split(_key(config, "bo"), F * P * R).reshape(F, P, R, -1)
+    sc, bc = scan_config(config), bo_config(config)
+    traces, timing = {}, {}
+    for kernel in tqdm(config.kernels, desc="bo", unit="kernel"):
+        base = make_closed_loop(sc, bc, kernel, mc, ms, config.qc_expectation)
+
+        t0 = time.perf_counter()
+        compiled = jax.jit(base).lower(keys, phantoms, fbs, variables, dk_params).compile()
+        t1 = time.perf_counter()
+        tr = jax.block_until_ready(compiled(keys, phantoms, fbs, variables, dk_params))
+        t2 = time.perf_counter()
+        timing[kernel] = {"compile_s": t1 - t0, "run_s": t2 - t1, "runs": F * P * R}
+        log(f"bo {kernel}: compile {t1 - t0:.1f} s, {F * P * R} runs × {config.n_steps} steps "
+            f"in {t2 - t1:.1f} s")
+        traces[kernel] = tr
+    # ground truth of every evaluated pose (one more compiled program)
+    poses = np.stack([np.asarray(traces[k].poses) for k in config.kernels])  # (K, F, P, R, T, 6)
+    shape = poses.shape[:-1]
+    ph_idx = np.broadcast_to(np.arange(P)[None, None, :, None, None], shape)
+    t0 = time.perf_counter()
+    gt_fn = make_ground_truth(sc, chunk=config.gt_chunk)
+    gq, gg = gt_fn(phantoms, jnp.asarray(ph_idx.reshape(-1), jnp.int32),
+                   jnp.asarray(poses.reshape(-1, 6)))
+    gq = np.asarray(gq).reshape(shape)
+    timing["ground_truth_s"] = time.perf_counter() - t0
+    np.savez(d / "traces.npz",
+             kernels=np.array(config.kernels), feedbacks=np.array(config.feedbacks),
+             phantoms=np.array(config.phantoms), poses=poses,
+             q=np.stack([np.asarray(traces[k].qualities) for k in config.kernels]),
+             best_so_far=np.stack([np.asarray(traces[k].best_so_far) for k in config.kernels]),
+             gt=gq, gt_grade=np.asarray(gg).reshape(shape),
+             n_nonfinite=np.stack([np.asarray(traces[k].n_nonfinite) for k in config.kernels]),
+             n_init=np.array(config.n_init))
+    (d / "timing.json").write_text(json.dumps(timing, indent=2))
+
+
+def stage_report(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None:
+    from jaxus.study.report import write_report
+
+    write_report(d, config, inputs["bo"], inputs["dkdata"], inputs["dk"])
+
+
+STAGE_FUNCS = {"dataset": stage_dataset, "iqe": stage_iqe, "dkdata": stage_dkdata, "dk": stage_dk,
+               "bo": stage_bo, "report": stage_report}
+
+
+def run_study(out, config: StudyConfig, *, log: Callable = print, stages=None) -> dict:
+    """Run (or resume) the study under ``out``; returns ``{stage: {"dir", "seconds", "cached"}}``.
+
+    ``stages`` (default :data:`STAGE_FUNCS`) maps stage names to functions, so tests can inject
+    failures or counters.
+    """
+    stages = STAGE_FUNCS if stages is None else stages
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "study_config.json").write_text(json.dumps(config.to_dict(), indent=2))
+    dirs = stage_dirs(config)
+    result = {}
+    for s in STAGES:
+        name, scfg = dirs[s]
+        d = out / name
+        done = d / "DONE"
+        if done.is_file():
+            info = json.loads(done.read_text())
+            result[s] = {"dir": str(d), "seconds": info["seconds"], "cached": True}
+            log(f"[{s}] cached: {d} ({info['seconds']:.1f} s when computed)")
+            continue
+        if d.exists():
+            shutil.rmtree(d)  # a half-written stage from an interrupted run
+        d.mkdir(parents=True)
+        (d / "config.json").write_text(json.dumps({"stage": s, **scfg, "study": config.to_dict()},
+                                                  indent=2, default=str))
+        log(f"[{s}] running -> {d}")
+        t0 = time.perf_counter()
+        inputs = {u: out / dirs[u][0] for u in UPSTREAM[s]}
+        stages[s](config, d, inputs, log)
+        sec = time.perf_counter() - t0
+        done.write_text(json.dumps({"seconds": sec, "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ",
+                                                                               time.gmtime()),
+                                    "machine": _machine()}))
+        result[s] = {"dir": str(d), "seconds": sec, "cached": False}
+        log(f"[{s}] done in {sec:.1f} s")
+    (out / "stages.json").write_text(json.dumps(result, indent=2))
+    # the report's files are also copied to the top of OUT for convenience
+    rep = Path(result["report"]["dir"])
+    for f in rep.iterdir():
+        if f.is_file() and f.name not in ("DONE", "config.json"):
+            shutil.copy2(f, out / f.name)
+    return result

@@ -1,0 +1,287 @@
+"""The study's numbers and report: per-cell metrics, DK-vs-RBF headline numbers, Markdown/CSV/PNG.
+
+Definitions (the paper does not spell them out; these are ours):
+
+* HQR sample: an evaluation with q > 0.8 on the feedback used in the loop (the trained IQE);
+  counted over the ``n_steps`` BO steps (the initial design, which is the same for both kernels
+  by construction, is excluded). ``*_gt`` fields count the simulator's ground truth instead.
+* steps to first HQR: the 1-based index of the first evaluation with q > 0.8, counting the initial
+  design; the median is over the runs that reach HQR (``null`` when none does).
+* % more HQR samples for DK than RBF (per feedback): 100 · (mean_DK − mean_RBF) / mean_RBF of the
+  HQR samples per run, pooled over phantoms; its 95% CI is a percentile bootstrap that resamples
+  runs within every cell (2000 resamples, fixed seed).
+* 95% CIs of per-cell means: Student t (shown when a cell has >= 5 runs).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["HQR", "summarise", "write_report"]
+
+HQR = 0.8
+_T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306,
+         9: 2.262, 10: 2.228, 15: 2.131, 20: 2.086, 30: 2.042, 60: 2.000, 120: 1.980}
+
+
+def _t975(dof: int) -> float:
+    ks = sorted(_T975)
+    for k in ks:
+        if dof <= k:
+            return _T975[k]
+    return 1.96
+
+
+def _mean_ci(x: np.ndarray) -> tuple[float, float, float] | None:
+    x = np.asarray(x, np.float64)
+    n = len(x)
+    if n < 5:
+        return None
+    m, s = float(x.mean()), float(x.std(ddof=1))
+    h = _t975(n - 1) * s / math.sqrt(n)
+    return m, m - h, m + h
+
+
+def _first_hqr(q: np.ndarray) -> np.ndarray:
+    """(R, T) -> (R,) 1-based index of the first q > HQR, NaN if never."""
+    hit = q > HQR
+    idx = np.argmax(hit, axis=-1).astype(np.float64) + 1
+    return np.where(hit.any(-1), idx, np.nan)
+
+
+def _pct_more(dk: list[np.ndarray], rbf: list[np.ndarray]) -> float | None:
+    a, b = np.mean(np.concatenate(dk)), np.mean(np.concatenate(rbf))
+    return None if b == 0 else float(100.0 * (a - b) / b)
+
+
+def summarise(q, best_so_far, gt, kernels, feedbacks, phantoms, n_init: int,
+              n_boot: int = 2000, seed: int = 0) -> dict:
+    """The study's summary from traces.
+
+    Args:
+      q, best_so_far, gt: (K, F, P, R, T) in-loop qualities, their running max, ground truth.
+      kernels, feedbacks, phantoms: names of the K, F, P axes.
+      n_init: initial-design evaluations at the start of each trace.
+
+    Returns:
+      ``{"cells": [...], "feedbacks": {fb: {...}}, "hqr_threshold": 0.8, ...}`` (JSON-ready).
+    """
+    q, best_so_far, gt = (np.asarray(a, np.float64) for a in (q, best_so_far, gt))
+    cells = []
+    per = {}
+    for ki, k in enumerate(kernels):
+        for fi, fb in enumerate(feedbacks):
+            for pi, ph in enumerate(phantoms):
+                qq, gg = q[ki, fi, pi], gt[ki, fi, pi]
+                hqr = (qq[:, n_init:] > HQR).sum(-1)
+                hqr_gt = (gg[:, n_init:] > HQR).sum(-1)
+                first = _first_hqr(qq)
+                final = best_so_far[ki, fi, pi, :, -1]
+                per[(k, fb, ph)] = hqr
+                reached = ~np.isnan(first)
+                c = {
+                    "phantom": ph, "feedback": fb, "kernel": k, "n_runs": int(qq.shape[0]),
+                    "hqr_samples_mean": float(hqr.mean()),
+                    "hqr_samples_sd": float(hqr.std(ddof=1)) if len(hqr) > 1 else 0.0,
+                    "median_steps_to_first_hqr": float(np.median(first[reached])) if reached.any()
+                    else None,
+                    "share_reaching_hqr": float(reached.mean()),
+                    "final_best_mean": float(final.mean()),
+                    "final_best_sd": float(final.std(ddof=1)) if len(final) > 1 else 0.0,
+                    "hqr_samples_gt_mean": float(hqr_gt.mean()),
+                    "share_reaching_hqr_gt": float((gg > HQR).any(-1).mean()),
+                    "final_best_gt_mean": float(gg.max(-1).mean()),
+                    "mean_q_gt_agreement": float(np.mean(np.abs(qq - gg))),
+                }
+                ci = _mean_ci(hqr)
+                if ci is not None:
+                    c["hqr_samples_ci95"] = [ci[1], ci[2]]
+                ci = _mean_ci(final)
+                if ci is not None:
+                    c["final_best_ci95"] = [ci[1], ci[2]]
+                cells.append(c)
+    fbs = {}
+    rng = np.random.default_rng(seed)
+    if "deep" in kernels and "rbf" in kernels:
+        for fb in feedbacks:
+            dk = [per[("deep", fb, ph)] for ph in phantoms]
+            rbf = [per[("rbf", fb, ph)] for ph in phantoms]
+            entry = {"pct_more_hqr_dk_vs_rbf": _pct_more(dk, rbf),
+                     "hqr_samples_dk_mean": float(np.mean(np.concatenate(dk))),
+                     "hqr_samples_rbf_mean": float(np.mean(np.concatenate(rbf)))}
+            if min(len(x) for x in dk + rbf) >= 5:
+                boots = []
+                for _ in range(n_boot):
+                    rs = [x[rng.integers(0, len(x), len(x))] for x in dk]
+                    rr = [x[rng.integers(0, len(x), len(x))] for x in rbf]
+                    v = _pct_more(rs, rr)
+                    if v is not None:
+                        boots.append(v)
+                if boots:
+                    entry["pct_more_hqr_ci95"] = [float(np.percentile(boots, 2.5)),
+                                                  float(np.percentile(boots, 97.5))]
+            fbs[fb] = entry
+    return {"hqr_threshold": HQR, "n_init": int(n_init), "n_steps": int(q.shape[-1] - n_init),
+            "cells": cells, "feedbacks": fbs,
+            "definitions": __doc__.split("Definitions", 1)[1].strip()}
+
+
+def _fmt(v, nd=2):
+    if v is None:
+        return "–"
+    if isinstance(v, float):
+        return f"{v:.{nd}f}"
+    return str(v)
+
+
+def _table(summary: dict) -> str:
+    rows = ["| phantom | feedback | kernel | runs | HQR samples/run | median steps to HQR | "
+            "share reaching HQR | final best | HQR samples/run (ground truth) |",
+            "|---|---|---|---|---|---|---|---|---|"]
+    for c in summary["cells"]:
+        hq = _fmt(c["hqr_samples_mean"], 1)
+        if "hqr_samples_ci95" in c:
+            lo, hi = c["hqr_samples_ci95"]
+            hq += f" [{lo:.1f}, {hi:.1f}]"
+        rows.append(f"| {c['phantom']} | {c['feedback']} | {c['kernel']} | {c['n_runs']} | {hq} | "
+                    f"{_fmt(c['median_steps_to_first_hqr'], 1)} | "
+                    f"{_fmt(c['share_reaching_hqr'])} | {_fmt(c['final_best_mean'], 3)} | "
+                    f"{_fmt(c['hqr_samples_gt_mean'], 1)} |")
+    return "\n".join(rows)
+
+
+def _headline(summary: dict) -> str:
+    lines = []
+    for fb, e in summary["feedbacks"].items():
+        s = f"- {fb}: DK has {_fmt(e['pct_more_hqr_dk_vs_rbf'], 1)}% more HQR samples than RBF " \
+            f"({e['hqr_samples_dk_mean']:.1f} vs {e['hqr_samples_rbf_mean']:.1f} per run)"
+        if "pct_more_hqr_ci95" in e:
+            lo, hi = e["pct_more_hqr_ci95"]
+            s += f", 95% CI [{lo:.1f}, {hi:.1f}]%"
+        lines.append(s + " (paper: 61.76% for q_c, 56.68% for q_s)")
+    for c in summary["cells"]:
+        if c["phantom"] == "P2":
+            lines.append(f"- P2, {c['feedback']}, {c['kernel']}: {c['share_reaching_hqr'] * 100:.0f}% "
+                         f"of runs reach HQR (paper: DK 5/5, RBF 3/5)")
+    return "\n".join(lines)
+
+
+def write_csv(path: Path, summary: dict) -> None:
+    keys = [k for k in summary["cells"][0] if not k.endswith("ci95")]
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(keys + ["hqr_samples_ci95_lo", "hqr_samples_ci95_hi"])
+        for c in summary["cells"]:
+            ci = c.get("hqr_samples_ci95", [None, None])
+            w.writerow([c[k] for k in keys] + ci)
+
+
+def plot_traces(path: Path, q, best, kernels, feedbacks, phantoms, fi: int, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    P = len(phantoms)
+    fig, axes = plt.subplots(2, P, figsize=(4 * P, 6), squeeze=False, sharex=True)
+    colors = {"deep": "tab:red", "rbf": "tab:blue"}
+    for pi, ph in enumerate(phantoms):
+        for ki, k in enumerate(kernels):
+            for row, arr in enumerate((q, best)):
+                a = np.asarray(arr[ki, fi, pi], np.float64)
+                a = np.where(np.isfinite(a), a, np.nan)
+                t = np.arange(1, a.shape[-1] + 1)
+                m, s = np.nanmean(a, 0), np.nanstd(a, 0)
+                ax = axes[row, pi]
+                ax.plot(t, m, color=colors.get(k), label="DK" if k == "deep" else "RBF")
+                ax.fill_between(t, m - s, m + s, color=colors.get(k), alpha=0.2)
+        axes[0, pi].set_title(f"{ph}")
+        axes[0, pi].axhline(HQR, color="gray", ls=":", lw=1)
+        axes[1, pi].axhline(HQR, color="gray", ls=":", lw=1)
+        axes[1, pi].set_xlabel("evaluation")
+    axes[0, 0].set_ylabel("quality (mean ± SD)")
+    axes[1, 0].set_ylabel("best so far (mean ± SD)")
+    axes[0, 0].legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_dk(path: Path, dkdata: dict, curves: dict, feedbacks) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    poses = dkdata["poses"]
+    fb = feedbacks[0]
+    sc = axes[0].scatter(poses[:, 0] * 1000, poses[:, 2], c=dkdata[fb], s=6, cmap="viridis",
+                         vmin=0, vmax=1)
+    axes[0].set_xlabel("x (mm)")
+    axes[0].set_ylabel("f_z (N)")
+    axes[0].set_title(f"(a) DK data: {len(poses)} LHS poses, colour = {fb}")
+    fig.colorbar(sc, ax=axes[0])
+    for f in feedbacks:
+        axes[1].hist(dkdata[f], bins=20, range=(0, 1), alpha=0.5, label=f)
+    axes[1].hist(dkdata["gt"], bins=20, range=(0, 1), histtype="step", color="k", label="truth")
+    axes[1].set_xlabel("quality")
+    axes[1].set_title("(a) quality distribution of the DK data")
+    axes[1].legend()
+    for f in feedbacks:
+        axes[2].plot(curves[f"{f}_train"], label=f"{f} train")
+        axes[2].plot(curves[f"{f}_val"], "--", label=f"{f} val")
+    axes[2].set_xlabel("epoch")
+    axes[2].set_ylabel("MSE")
+    axes[2].set_yscale("log")
+    axes[2].set_title("(b) Deep-Kernel learning curve")
+    axes[2].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_report(d: Path, config, bo_dir: Path, dkdata_dir: Path | None, dk_dir: Path | None,
+                 timing: dict | None = None) -> dict:
+    """Write summary.json, summary.csv, report.md, fig*.png, traces.npz and config.json into d."""
+    d = Path(d)
+    z = dict(np.load(Path(bo_dir) / "traces.npz"))
+    kernels, feedbacks, phantoms = (list(map(str, z[k])) for k in ("kernels", "feedbacks",
+                                                                      "phantoms"))
+    summary = summarise(z["q"], z["best_so_far"], z["gt"], kernels, feedbacks, phantoms,
+                        int(z["n_init"]), seed=config.seed)
+    summary["config"] = config.to_dict()
+    tfile = Path(bo_dir) / "timing.json"
+    if tfile.is_file():
+        summary["bo_timing"] = json.loads(tfile.read_text())
+    (d / "summary.json").write_text(json.dumps(summary, indent=2))
+    (d / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
+    write_csv(d / "summary.csv", summary)
+    shutil.copy2(Path(bo_dir) / "traces.npz", d / "traces.npz")
+    figs = []
+    for fi, fb in enumerate(feedbacks):
+        name = f"fig_{fb}.png"
+        plot_traces(d / name, z["q"], z["best_so_far"], kernels, feedbacks, phantoms, fi,
+                    f"feedback {fb}: DK vs RBF (in-loop IQE quality)")
+        figs.append(name)
+    if dkdata_dir is not None and dk_dir is not None:
+        dkd = dict(np.load(Path(dkdata_dir) / "dkdata.npz"))
+        curves = dict(np.load(Path(dk_dir) / "curves.npz"))
+        plot_dk(d / "fig4_dk.png", dkd, curves, feedbacks)
+        figs.append("fig4_dk.png")
+    md = [f"# jaxus study ({config.preset} preset)", "",
+          f"{len(phantoms)} phantoms × {len(feedbacks)} feedbacks × {len(kernels)} kernels, "
+          f"{config.runs} runs per cell, {config.n_init} initial + {config.n_steps} BO steps, "
+          f"{config.image_size}×{config.image_size} images.", "",
+          "## Headline numbers", "", _headline(summary), "", "## Per cell", "", _table(summary), "",
+          "## Figures", ""] + [f"![{f}]({f})" for f in figs] + [
+          "", "## Definitions", "", summary["definitions"], ""]
+    (d / "report.md").write_text("\n".join(md))
+    return summary
