@@ -35,15 +35,18 @@ __all__ = ["FEEDBACK_INDEX", "make_objective", "make_closed_loop", "make_ground_
 FEEDBACK_INDEX = {"qc": 0, "qs": 1}
 
 
-def make_objective(scan_config: ScanConfig, qc_model, qs_model, expectation: bool = False):
+def make_objective(scan_config: ScanConfig, qc_model, qs_model, expectation: bool = False,
+                   scan_fn=scan):
     """``objective(phantom, feedback, variables, pose) -> q``: the in-loop quality of one pose.
 
     ``variables = {"qc": ..., "qs": ...}`` (the estimators' Flax variables, traced); ``feedback``
-    is 0 (q_c) or 1 (q_s).
+    is 0 (q_c) or 1 (q_s). ``scan_fn(phantom, pose, scan_config)`` returns an object with
+    ``image`` (H, W) and ``force`` (default: the MJX simulator :func:`jaxus.phantom.scan`; tests
+    pass a cheap stand-in).
     """
 
     def objective(phantom, feedback, variables, pose):
-        s = scan(phantom, pose, scan_config)
+        s = scan_fn(phantom, pose, scan_config)
         qc = qc_apply(qc_model, variables["qc"], s.image, expectation)
         qs = qs_apply(qs_model, variables["qs"], s.image)
         q = jnp.where(feedback == 0, qc, qs)
@@ -53,9 +56,12 @@ def make_objective(scan_config: ScanConfig, qc_model, qs_model, expectation: boo
 
 
 def make_closed_loop(scan_config: ScanConfig, bo_config: bo.BOConfig, kernel: str, qc_model,
-                     qs_model, expectation: bool = False):
-    """The study program for one kernel (see the module docstring for shapes); not yet jitted."""
-    objective = make_objective(scan_config, qc_model, qs_model, expectation)
+                     qs_model, expectation: bool = False, scan_fn=scan):
+    """The study program for one kernel (see the module docstring for shapes); not yet jitted.
+
+    ``scan_fn``: see :func:`make_objective`.
+    """
+    objective = make_objective(scan_config, qc_model, qs_model, expectation, scan_fn)
 
     def one_run(key, phantom, feedback, variables, dk_params):
         cfg = bo_config

@@ -43,6 +43,7 @@ STAGE_FIELDS = {
 UPSTREAM = {"dataset": (), "iqe": ("dataset",), "dkdata": ("iqe",), "dk": ("dkdata",),
             "bo": ("iqe", "dk"), "report": ("bo", "dkdata", "dk")}
 _SEED_OFFSET = {s: i for i, s in enumerate(STAGES)}
+SCAN_BATCH = 256  # fixed batch of the dataset / DK-data scans (one compile, reused)
 
 
 def stage_dirs(config: StudyConfig) -> dict[str, tuple[str, dict]]:
@@ -96,8 +97,13 @@ def stage_dataset(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> 
         bar.n = int(np.minimum(counts, quota).sum())
         bar.refresh()
 
+    # small images: screen at the final size in render batches of the screening size, so the
+    # whole stage (and the DK-data stage) uses ONE compiled scan program (compiles are slow on CPU)
+    small = config.image_size <= 64
+    extra = dict(screen_size=config.image_size, batch=SCAN_BATCH, render_batch=SCAN_BATCH) \
+        if small else {}
     records = sample_balanced(_key(config, "dataset"), config.n_images, config.dataset_phantoms,
-                              scan_config(config), progress=progress)
+                              scan_config(config), progress=progress, **extra)
     bar.close()
     n_val = round(config.n_images * config.val_fraction)
     grades = np.array([r.grade for r in records], np.int32)
@@ -196,18 +202,25 @@ def stage_dkdata(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> N
 
     key = _key(config, "dkdata")
     out = {k: [] for k in ("poses", "phantom", "qc", "qs", "gt", "grade")}
-    chunk = 100 if config.dk_per_phantom % 100 == 0 else None
-    for i, name in enumerate(tqdm(config.dk_phantoms, desc="dkdata", unit="phantom")):
+    n = config.dk_per_phantom
+    n_blocks = -(-n // SCAN_BATCH)
+    bar = tqdm(total=n * len(config.dk_phantoms), desc="dkdata", unit="pose")
+    for i, name in enumerate(config.dk_phantoms):
         ph = PHANTOMS[name]
-        poses = space.latin_hypercube(jax.random.fold_in(key, i), config.dk_per_phantom)
-        s = scan_batch(ph, poses, sc, chunk=chunk)
-        qc, qs = score(variables, s.image, s.force, ph.min_force)
-        out["poses"].append(np.asarray(poses))
-        out["phantom"].append(np.full(len(poses), name))
-        out["qc"].append(np.asarray(qc))
-        out["qs"].append(np.asarray(qs))
-        out["gt"].append(np.asarray(s.quality))
-        out["grade"].append(np.asarray(s.grade))
+        poses = np.asarray(space.latin_hypercube(jax.random.fold_in(key, i), n))
+        padded = np.concatenate([poses, np.repeat(poses[:1], n_blocks * SCAN_BATCH - n, 0)])
+        res = {k: [] for k in ("qc", "qs", "gt", "grade")}
+        for b in range(n_blocks):  # fixed (SCAN_BATCH, 6) blocks: the dataset stage's program
+            s = scan_batch(ph, jnp.asarray(padded[b * SCAN_BATCH:(b + 1) * SCAN_BATCH]), sc)
+            qc, qs = score(variables, s.image, s.force, ph.min_force)
+            for k, v in (("qc", qc), ("qs", qs), ("gt", s.quality), ("grade", s.grade)):
+                res[k].append(np.asarray(v))
+            bar.update(min(SCAN_BATCH, n - b * SCAN_BATCH))
+        out["poses"].append(poses)
+        out["phantom"].append(np.full(n, name))
+        for k, v in res.items():
+            out[k].append(np.concatenate(v)[:n])
+    bar.close()
     np.savez(d / "dkdata.npz", **{k: np.concatenate(v) for k, v in out.items()})
 
 

@@ -264,7 +264,8 @@ def write_report(d: Path, config, bo_dir: Path, dkdata_dir: Path | None, dk_dir:
     (d / "summary.json").write_text(json.dumps(summary, indent=2))
     (d / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
     write_csv(d / "summary.csv", summary)
-    shutil.copy2(Path(bo_dir) / "traces.npz", d / "traces.npz")
+    if Path(bo_dir).resolve() != d.resolve():
+        shutil.copy2(Path(bo_dir) / "traces.npz", d / "traces.npz")
     figs = []
     for fi, fb in enumerate(feedbacks):
         name = f"fig_{fb}.png"

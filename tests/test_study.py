@@ -1,0 +1,207 @@
+"""jaxus study: the closed-loop program, reproducibility, stage caching/resume, the report.
+
+The closed-loop tests use the real GP/EI/IQE code with tiny networks but a cheap analytic stand-in
+for the MJX simulator (``scan_fn``): compiling MJX inside the BO program takes minutes on a 2-core
+CPU. The full path (MJX in the loop) runs in ``jaxus study`` and in ``test_tiny_study_end_to_end``
+(marked slow, skipped unless JAXUS_SLOW=1).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxus import bo
+from jaxus.iqe_flax import estimator
+from jaxus.iqe_flax.transforms import InputConfig
+from jaxus.phantom import PHANTOMS, ScanConfig, stack_phantoms
+from jaxus.study import config as study_config
+from jaxus.study import pipeline, report
+from jaxus.study.loop import make_closed_loop
+
+S = 16
+INP = InputConfig(size=S, channels=1, mean=(0.449,), std=(0.226,))
+SC = ScanConfig(image_size=(S, S), physics_steps=5)
+BOC = bo.BOConfig(n_steps=3, n_init=2, n_candidates=16, n_starts=2, ascent_steps=3)
+NAMES = ("P0", "P1", "P2")
+
+
+class _FakeScan(NamedTuple):
+    image: jax.Array
+    force: jax.Array
+
+
+def fake_scan(phantom, pose, config):
+    """A bright blob whose position follows x and depth the phantom's layer; force = f_z."""
+    h = config.image_size[0]
+    yy, xx = jnp.meshgrid(jnp.linspace(0, 1, h), jnp.linspace(0, 1, h), indexing="ij")
+    cx = 0.5 + 8.0 * pose[0] + pose[5]
+    cy = 0.4 + 10.0 * phantom.layer_thickness + pose[4]
+    img = jnp.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / 0.03) * (0.3 + pose[2] / 25.0)
+    return _FakeScan(img.astype(jnp.float32), pose[2])
+
+
+@pytest.fixture(scope="module")
+def loop():
+    mc = estimator.build_model("classifier-ssop", estimator.default_config(
+        "classifier-ssop", stage_sizes=(1,), width=4, ssop_channels=8, ssop_grid=2, input=INP))
+    ms = estimator.build_model("unet", estimator.default_config(
+        "unet", width=4, depth=1, area_ref=0.2, input=INP))
+    variables = {"qc": estimator.init_variables(mc, 0), "qs": estimator.init_variables(ms, 1)}
+    study = make_closed_loop(SC, BOC, "rbf", mc, ms, expectation=True, scan_fn=fake_scan)
+    fn = jax.jit(study)
+    phantoms = stack_phantoms([PHANTOMS[n] for n in NAMES])
+    keys = jax.random.split(jax.random.PRNGKey(3), 2 * 3 * 2).reshape(2, 3, 2, -1)
+    fbs = jnp.array([0, 1], jnp.int32)
+    tr = fn(keys, phantoms, fbs, variables, None)
+    return dict(fn=fn, phantoms=phantoms, keys=keys, fbs=fbs, variables=variables, trace=tr)
+
+
+def test_trace_shapes_and_force_gate(loop):
+    tr = loop["trace"]
+    assert tr.poses.shape == (2, 3, 2, BOC.n_total, 6)
+    assert tr.qualities.shape == (2, 3, 2, BOC.n_total)
+    q, f = np.asarray(tr.qualities), np.asarray(tr.poses[..., 2])
+    assert np.all((q >= 0) & (q <= 1))
+    fmin = np.asarray(loop["phantoms"].min_force)[None, :, None, None]
+    assert np.all(q[f < fmin] == 0)  # q = 0 below the phantom's contact minimum
+
+
+def test_vmapped_cell_equals_cell_alone(loop):
+    f, p, r = 1, 2, 1
+    one = jax.tree.map(lambda a: a[p:p + 1], loop["phantoms"])
+    alone = loop["fn"](loop["keys"][f:f + 1, p:p + 1, r:r + 1], one, loop["fbs"][f:f + 1],
+                       loop["variables"], None)
+    head = BOC.n_init + 1  # BO amplifies batched-vs-unbatched float32 rounding: compare the head
+    np.testing.assert_allclose(np.asarray(alone.poses[0, 0, 0, :head]),
+                               np.asarray(loop["trace"].poses[f, p, r, :head]), rtol=1e-3, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(alone.qualities[0, 0, 0, :head]),
+                               np.asarray(loop["trace"].qualities[f, p, r, :head]), atol=1e-4)
+
+
+def test_same_seed_same_results(loop):
+    again = loop["fn"](loop["keys"], loop["phantoms"], loop["fbs"], loop["variables"], None)
+    np.testing.assert_array_equal(np.asarray(again.poses), np.asarray(loop["trace"].poses))
+    np.testing.assert_array_equal(np.asarray(again.qualities), np.asarray(loop["trace"].qualities))
+
+
+def test_stage_hashes_follow_dependencies():
+    a = pipeline.stage_dirs(study_config.preset("quick"))
+    b = pipeline.stage_dirs(study_config.preset("quick", runs=7))
+    for s in ("dataset", "iqe", "dkdata", "dk"):
+        assert a[s][0] == b[s][0]  # more runs: nothing upstream of BO recomputes
+    assert a["bo"][0] != b["bo"][0] and a["report"][0] != b["report"][0]
+    c = pipeline.stage_dirs(study_config.preset("quick", iqe_epochs=3))
+    assert c["dataset"][0] == a["dataset"][0] and c["iqe"][0] != a["iqe"][0]
+    assert c["dk"][0] != a["dk"][0]  # downstream of the IQE
+
+
+def _synthetic_traces(d, K=2, F=2, P=3, R=6, T=12, n_init=2, seed=0):
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(0, 0.75, (K, F, P, R, T))
+    q[1, :, :, :, 5:] = 0.9  # "deep" reaches HQR at evaluation 6 in every run
+    q[0, :, :2, :3, 8:] = 0.85  # "rbf": half the runs on P0/P1 from evaluation 9, never on P2
+    best = np.maximum.accumulate(q, axis=-1)
+    np.savez(d / "traces.npz", kernels=np.array(["rbf", "deep"]), feedbacks=np.array(["qc", "qs"]),
+             phantoms=np.array(NAMES), poses=np.zeros((K, F, P, R, T, 6)), q=q, best_so_far=best,
+             gt=q, gt_grade=np.ones(q.shape, int), n_nonfinite=np.zeros((K, F, P, R)),
+             n_init=np.array(n_init))
+    return q
+
+
+def test_report_contains_headline_numbers(tmp_path):
+    q = _synthetic_traces(tmp_path)
+    cfg = study_config.preset("quick", runs=6, n_init=2, n_steps=10)
+    s = report.write_report(tmp_path, cfg, tmp_path, None, None)
+    cell = {(c["phantom"], c["feedback"], c["kernel"]): c for c in s["cells"]}
+    assert len(cell) == 12 and cell[("P0", "qc", "deep")]["n_runs"] == 6
+    assert cell[("P2", "qs", "deep")]["median_steps_to_first_hqr"] == 6
+    assert cell[("P2", "qs", "deep")]["share_reaching_hqr"] == 1.0
+    assert cell[("P2", "qc", "rbf")]["share_reaching_hqr"] == 0.0
+    assert cell[("P0", "qc", "rbf")]["share_reaching_hqr"] == 0.5
+    assert cell[("P0", "qc", "rbf")]["median_steps_to_first_hqr"] == 9
+    assert cell[("P0", "qc", "deep")]["hqr_samples_mean"] == 7  # evaluations 6..12 of 3..12
+    assert "hqr_samples_ci95" in cell[("P0", "qc", "deep")]
+    rbf = (q[0, 0, :, :, 2:] > 0.8).sum(-1).mean()
+    dk = (q[1, 0, :, :, 2:] > 0.8).sum(-1).mean()
+    fb = s["feedbacks"]["qc"]
+    assert fb["pct_more_hqr_dk_vs_rbf"] == pytest.approx(100 * (dk - rbf) / rbf)
+    lo, hi = fb["pct_more_hqr_ci95"]
+    assert lo <= fb["pct_more_hqr_dk_vs_rbf"] <= hi
+    assert cell[("P1", "qs", "deep")]["final_best_mean"] == pytest.approx(0.9)
+    on_disk = json.loads((tmp_path / "summary.json").read_text())
+    assert on_disk["feedbacks"]["qs"]["pct_more_hqr_dk_vs_rbf"] == pytest.approx(
+        s["feedbacks"]["qs"]["pct_more_hqr_dk_vs_rbf"])
+    md = (tmp_path / "report.md").read_text()
+    assert "more HQR samples than RBF" in md and f"{fb['pct_more_hqr_dk_vs_rbf']:.1f}%" in md
+    for f in ("summary.csv", "fig_qc.png", "fig_qs.png", "traces.npz", "config.json"):
+        assert (tmp_path / f).is_file()
+
+
+def test_interrupted_study_resumes_without_recomputing(tmp_path):
+    calls = {s: 0 for s in pipeline.STAGES}
+
+    def stub(name):
+        def fn(config, d, inputs, log):
+            calls[name] += 1
+            for u, ud in inputs.items():
+                assert (ud / "DONE").is_file(), f"{name} ran before {u} finished"
+            if name == "bo":
+                _synthetic_traces(d)
+            elif name == "report":
+                report.write_report(d, config, inputs["bo"], None, None)
+            else:
+                (d / "out.txt").write_text(name)
+        return fn
+
+    stages = {s: stub(s) for s in pipeline.STAGES}
+    boom = dict(stages)
+
+    def crash(config, d, inputs, log):
+        (d / "partial").write_text("half")
+        raise KeyboardInterrupt
+
+    boom["dk"] = crash
+    cfg = study_config.preset("quick", runs=6)
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.run_study(tmp_path, cfg, stages=boom, log=lambda *a: None)
+    assert calls == {"dataset": 1, "iqe": 1, "dkdata": 1, "dk": 0, "bo": 0, "report": 0}
+    dirs = pipeline.stage_dirs(cfg)
+    assert not (tmp_path / dirs["dk"][0] / "DONE").exists()
+    mtime = (tmp_path / dirs["dataset"][0] / "DONE").stat().st_mtime_ns
+    res = pipeline.run_study(tmp_path, cfg, stages=stages, log=lambda *a: None)
+    assert calls == {s: 1 for s in pipeline.STAGES}
+    assert [res[s]["cached"] for s in pipeline.STAGES] == [True] * 3 + [False] * 3
+    assert (tmp_path / dirs["dataset"][0] / "DONE").stat().st_mtime_ns == mtime
+    assert not (tmp_path / dirs["dk"][0] / "partial").exists()  # the half-written stage was redone
+    assert (tmp_path / "summary.json").is_file()
+    stage_cfg = json.loads((tmp_path / dirs["bo"][0] / "config.json").read_text())
+    assert stage_cfg["runs"] == 6 and stage_cfg["upstream"]["dk"] == dirs["dk"][0]
+    # a rerun of a finished study computes nothing; more runs recompute only bo + report
+    pipeline.run_study(tmp_path, cfg, stages=stages, log=lambda *a: None)
+    pipeline.run_study(tmp_path, dataclasses.replace(cfg, runs=9), stages=stages, log=lambda *a: None)
+    assert calls == {"dataset": 1, "iqe": 1, "dkdata": 1, "dk": 1, "bo": 2, "report": 2}
+
+
+TINY = dict(image_size=16, n_images=25, iqe_epochs=1, iqe_batch=8, dk_per_phantom=20,
+            dk_max_epochs=5, dk_hidden=(8, 8), runs=2, n_steps=2, n_init=2, n_candidates=16,
+            n_starts=2, ascent_steps=2, physics_steps=20, gt_chunk=16,
+            classifier=(("stage_sizes", (1,)), ("width", 4), ("ssop_channels", 8), ("ssop_grid", 2)),
+            unet=(("width", 4), ("depth", 1)))
+
+
+@pytest.mark.skipif(not os.environ.get("JAXUS_SLOW"), reason="minutes on CPU; set JAXUS_SLOW=1")
+def test_tiny_study_end_to_end(tmp_path):
+    cfg = study_config.preset("quick", **TINY)
+    res = pipeline.run_study(tmp_path, cfg, log=lambda *a: None)
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert len(s["cells"]) == 12 and set(s["feedbacks"]) == {"qc", "qs"}
+    again = pipeline.run_study(tmp_path, cfg, log=lambda *a: None)
+    assert all(again[k]["cached"] for k in res)
