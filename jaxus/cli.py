@@ -158,12 +158,21 @@ def _add_study(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=None, help="BO steps per run (paper: 50)")
     p.add_argument("--no-png", action="store_true", help="do not write the PNG dataset")
+    p.add_argument("--fast-compile", choices=["auto", "on", "off"], default="auto",
+                   help="XLA backend optimisation level 0 (compiles ~3x faster on CPU, runs a bit "
+                        "slower); auto = on for the quick preset")
     p.set_defaults(func=_run_study)
 
 
 def _run_study(args) -> int:
     import json
+    import os
 
+    if args.fast_compile == "on" or (args.fast_compile == "auto" and args.preset == "quick"):
+        # read when the XLA backend starts (the first computation), so setting it here works even
+        # though importing the IQE subcommands has already imported jax
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
+                                   " --xla_llvm_disable_expensive_passes=true").strip()
     from jaxus.study import preset, run_study
 
     over = {"seed": args.seed}

@@ -31,6 +31,12 @@ INP = InputConfig(size=S, channels=1, mean=(0.449,), std=(0.226,))
 SC = ScanConfig(image_size=(S, S), physics_steps=5)
 BOC = bo.BOConfig(n_steps=3, n_init=2, n_candidates=16, n_starts=2, ascent_steps=3)
 NAMES = ("P0", "P1", "P2")
+# XLA:CPU at optimisation level 0 compiles the BO program ~3x faster (see docs/study.md)
+FAST = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def _compile(fn, *args):
+    return jax.jit(fn).lower(*args).compile(compiler_options=FAST)
 
 
 class _FakeScan(NamedTuple):
@@ -56,12 +62,13 @@ def loop():
         "unet", width=4, depth=1, area_ref=0.2, input=INP))
     variables = {"qc": estimator.init_variables(mc, 0), "qs": estimator.init_variables(ms, 1)}
     study = make_closed_loop(SC, BOC, "rbf", mc, ms, expectation=True, scan_fn=fake_scan)
-    fn = jax.jit(study)
     phantoms = stack_phantoms([PHANTOMS[n] for n in NAMES])
     keys = jax.random.split(jax.random.PRNGKey(3), 2 * 3 * 2).reshape(2, 3, 2, -1)
     fbs = jnp.array([0, 1], jnp.int32)
+    fn = _compile(study, keys, phantoms, fbs, variables, None)
     tr = fn(keys, phantoms, fbs, variables, None)
-    return dict(fn=fn, phantoms=phantoms, keys=keys, fbs=fbs, variables=variables, trace=tr)
+    return dict(study=study, fn=fn, phantoms=phantoms, keys=keys, fbs=fbs, variables=variables,
+                trace=tr)
 
 
 def test_trace_shapes_and_force_gate(loop):
@@ -77,8 +84,9 @@ def test_trace_shapes_and_force_gate(loop):
 def test_vmapped_cell_equals_cell_alone(loop):
     f, p, r = 1, 2, 1
     one = jax.tree.map(lambda a: a[p:p + 1], loop["phantoms"])
-    alone = loop["fn"](loop["keys"][f:f + 1, p:p + 1, r:r + 1], one, loop["fbs"][f:f + 1],
-                       loop["variables"], None)
+    args = (loop["keys"][f:f + 1, p:p + 1, r:r + 1], one, loop["fbs"][f:f + 1], loop["variables"],
+            None)
+    alone = _compile(loop["study"], *args)(*args)
     head = BOC.n_init + 1  # BO amplifies batched-vs-unbatched float32 rounding: compare the head
     np.testing.assert_allclose(np.asarray(alone.poses[0, 0, 0, :head]),
                                np.asarray(loop["trace"].poses[f, p, r, :head]), rtol=1e-3, atol=1e-5)
