@@ -24,6 +24,7 @@ class StudyConfig:
       unet: overrides of the q_s U-Net's ``UNetConfig``.
       channels: IQE input channels (3 = gray replicated, the USQNet default; 1 is cheaper).
       iqe_epochs, iqe_batch: IQE training (USQNet: 100 epochs, batch 16).
+      classifier_train, unet_train: other ``iqe_flax.train.TrainConfig`` overrides (optimizer, lr).
       qc_expectation: q_c from the expected grade instead of the argmax grade (paper: argmax).
       dk_phantoms, dk_per_phantom: Deep-Kernel data (paper: 600 LHS poses on each of P0 and P1).
       dk_hidden, dk_max_epochs, dk_patience: φ_D training.
@@ -47,6 +48,8 @@ class StudyConfig:
     channels: int = 3
     iqe_epochs: int = 100
     iqe_batch: int = 16
+    classifier_train: tuple[tuple[str, object], ...] = ()
+    unet_train: tuple[tuple[str, object], ...] = ()
     qc_expectation: bool = False
     dk_phantoms: tuple[str, ...] = ("P0", "P1")
     dk_per_phantom: int = 600
@@ -89,8 +92,12 @@ PRESETS: dict[str, StudyConfig] = {
         classifier=(("stage_sizes", (1, 1)), ("width", 8), ("ssop_channels", 16), ("ssop_grid", 4)),
         unet=(("width", 8), ("depth", 2)),
         channels=1,
-        iqe_epochs=12,
+        iqe_epochs=30,
         iqe_batch=32,
+        # a tiny net, few epochs: Adam 3e-3 learns (val corr(q_c, truth) 0.85); USQNet's SGD 5e-3
+        # stays near chance in 12 epochs
+        classifier_train=(("optimizer", "adam"), ("lr", 3e-3), ("weight_decay", 0.0)),
+        unet_train=(("lr", 3e-3),),
         dk_hidden=(400, 300),
         dk_max_epochs=200,
         dk_patience=30,

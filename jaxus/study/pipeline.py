@@ -31,7 +31,8 @@ STAGES = ("dataset", "iqe", "dkdata", "dk", "bo", "report")
 STAGE_FIELDS = {
     "dataset": ("seed", "image_size", "physics_steps", "timestep", "n_images", "val_fraction",
                 "dataset_phantoms", "write_png"),
-    "iqe": ("seed", "classifier", "unet", "channels", "iqe_epochs", "iqe_batch"),
+    "iqe": ("seed", "classifier", "unet", "channels", "iqe_epochs", "iqe_batch", "classifier_train",
+            "unet_train"),
     "dkdata": ("seed", "dk_phantoms", "dk_per_phantom", "qc_expectation", "physics_steps",
                "timestep", "image_size"),
     "dk": ("seed", "dk_hidden", "dk_max_epochs", "dk_patience", "feedbacks"),
@@ -156,7 +157,8 @@ def stage_iqe(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None
         arrays = arrays.subset(np.flatnonzero(arrays.split == "train"))
     for name, kind in (("qc", "classifier-ssop"), ("qs", "unet")):
         over = _iqe_overrides(config, kind)
-        tover = dict(epochs=config.iqe_epochs, batch_size=config.iqe_batch, seed=config.seed)
+        tover = dict(epochs=config.iqe_epochs, batch_size=config.iqe_batch, seed=config.seed,
+                     **dict(config.unet_train if kind == "unet" else config.classifier_train))
         if kind == "unet":
             over["area_ref"] = train.reference_area(arrays.masks)
             tcfg = train.default_train_config("unet", **tover)
