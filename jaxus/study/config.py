@@ -102,9 +102,9 @@ PRESETS: dict[str, StudyConfig] = {
         dk_max_epochs=200,
         dk_patience=30,
         runs=3,
-        n_candidates=256,
+        n_candidates=128,
         n_starts=4,
-        ascent_steps=20,
+        ascent_steps=10,
     ),
     # GPU, the paper's sizes: 224 px, 2290 images, RN50 + SSoP and a U-Net, 5 runs per cell.
     "paper": StudyConfig(preset="paper"),
