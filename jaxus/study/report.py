@@ -164,7 +164,8 @@ def _headline(summary: dict) -> str:
         if "pct_more_hqr_ci95" in e:
             lo, hi = e["pct_more_hqr_ci95"]
             s += f", 95% CI [{lo:.1f}, {hi:.1f}]%"
-        lines.append(s + " (paper: 61.76% for q_c, 56.68% for q_s)")
+        paper = {"qc": "61.76%", "qs": "56.68%"}.get(fb, "–")
+        lines.append(s + f" (paper: {paper})")
     for c in summary["cells"]:
         if c["phantom"] == "P2":
             lines.append(f"- P2, {c['feedback']}, {c['kernel']}: {c['share_reaching_hqr'] * 100:.0f}% "
