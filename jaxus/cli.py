@@ -189,7 +189,10 @@ def _run_study(args) -> int:
         print(f"  {s:>8}: {r['seconds']:7.1f}{'  (cached)' if r['cached'] else ''}")
     summary = json.loads(open(f"{args.out}/summary.json").read())
     for fb, e in summary["feedbacks"].items():
-        print(f"{fb}: DK {e['pct_more_hqr_dk_vs_rbf']}% more HQR samples than RBF")
+        pct = e["pct_more_hqr_dk_vs_rbf"]
+        pct = "n/a" if pct is None else f"{pct:.1f}%"
+        print(f"{fb}: DK has {pct} more HQR samples than RBF ({e['hqr_samples_dk_mean']:.1f} vs "
+              f"{e['hqr_samples_rbf_mean']:.1f} per run)")
     print(f"report: {args.out}/report.md")
     return 0
 
