@@ -258,8 +258,13 @@ def step(
 
 
 def run(key: jax.Array, objective: Callable[[jax.Array], jax.Array], config: BOConfig) -> Trace:
-    """A whole BO run: the initial design evaluated in one vmapped call, then ``lax.scan`` over
-    ``n_steps`` BO steps.
+    """A whole BO run: the initial design evaluated one pose at a time (``lax.map``), then
+    ``lax.scan`` over ``n_steps`` BO steps.
+
+    The design is mapped, not vmapped, so that when many runs are vmapped the objective sees one
+    batch of size (runs) at a time in the design as in the steps: a vmapped design would put
+    n_init × runs images through the in-loop IQEs at once (a U-Net at 224² on 3000 images needs
+    more memory than an H100 has).
 
     Args:
       key: PRNG key; the same key and config give the same trace.
@@ -272,7 +277,7 @@ def run(key: jax.Array, objective: Callable[[jax.Array], jax.Array], config: BOC
     dtype = _dtype(config)
     state = init(key, config)
     design_poses = space.from_unit(state.design, config.box).astype(dtype)
-    q0 = jax.vmap(objective)(design_poses).astype(dtype)
+    q0 = jax.lax.map(objective, design_poses).astype(dtype)
     state = jax.lax.fori_loop(
         0, config.n_init, lambda i, s: update(s, design_poses[i], q0[i], config), state
     )

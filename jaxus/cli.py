@@ -155,12 +155,15 @@ def _add_study(sub) -> None:
     p.add_argument("--preset", choices=["quick", "paper"], default="quick",
                    help="quick: CPU, small images and nets (default); paper: GPU, paper sizes")
     p.add_argument("--runs", type=int, default=None, help="BO runs per cell (default: preset's)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=None, help="root seed (default 0)")
     p.add_argument("--steps", type=int, default=None, help="BO steps per run (paper: 50)")
     p.add_argument("--no-png", action="store_true", help="do not write the PNG dataset")
     p.add_argument("--fast-compile", choices=["auto", "on", "off"], default="auto",
                    help="XLA backend optimisation level 0 (compiles ~3x faster on CPU, runs a bit "
                         "slower); auto = on for the quick preset")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a StudyConfig field (JSON value), e.g. --set iqe_epochs=20 "
+                        "--set 'unet={\"width\": 16}'; repeatable; changes the stage hashes")
     p.set_defaults(func=_run_study)
 
 
@@ -174,8 +177,14 @@ def _run_study(args) -> int:
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
                                    " --xla_llvm_disable_expensive_passes=true").strip()
     from jaxus.study import preset, run_study
+    from jaxus.study.config import parse_overrides
 
-    over = {"seed": args.seed}
+    try:
+        over = parse_overrides(args.set)
+    except ValueError as e:
+        raise SystemExit(f"jaxus study: {e}") from None
+    if args.seed is not None:
+        over["seed"] = args.seed
     if args.runs is not None:
         over["runs"] = args.runs
     if args.steps is not None:

@@ -111,6 +111,30 @@ def test_stage_hashes_follow_dependencies():
     assert c["dk"][0] != a["dk"][0]  # downstream of the IQE
 
 
+def test_overrides_parse_validate_and_rehash():
+    over = study_config.parse_overrides(
+        ["iqe_epochs=7", 'unet={"width": 16, "dtype": "bfloat16"}', "timestep=1",
+         'phantoms=["P0", "P2"]'])
+    assert over == {"iqe_epochs": 7, "unet": (("width", 16), ("dtype", "bfloat16")),
+                    "timestep": 1.0, "phantoms": ("P0", "P2")}
+    cfg = study_config.preset("paper", **over)
+    base = pipeline.stage_dirs(study_config.preset("paper"))
+    new = pipeline.stage_dirs(cfg)
+    assert new["dataset"][0] != base["dataset"][0]  # timestep changed the simulation
+    for bad, says in (("iqe_epochs=2.5", "int"), ("nope=1", "iqe_epochs"), ("unet=3", "JSON object"),
+                      ("write_png=1", "bool"), ("runs", "KEY=VALUE")):
+        with pytest.raises(ValueError, match=says):
+            study_config.parse_overrides([bad])
+
+
+def test_cli_refuses_a_bad_override_before_any_work(tmp_path, capsys):
+    from jaxus.cli import main
+
+    with pytest.raises(SystemExit, match="n_step"):
+        main(["study", "--out", str(tmp_path / "s"), "--set", "n_step=3"])
+    assert not (tmp_path / "s").exists()
+
+
 def _synthetic_traces(d, K=2, F=2, P=3, R=6, T=12, n_init=2, seed=0):
     rng = np.random.default_rng(seed)
     q = rng.uniform(0, 0.75, (K, F, P, R, T))

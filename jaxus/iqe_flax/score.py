@@ -38,7 +38,9 @@ def qc_apply(model, variables, image: jax.Array, expectation: bool = False) -> j
     :func:`make_qc` does) embeds them as constants in the compiled program.
     """
     k = model.config.num_classes
-    logits = model.apply(variables, preprocess(image, model.config.input)[None], train=False)[0]
+    # float32 head even under bfloat16 compute: q_s averages ~50k probabilities
+    logits = model.apply(variables, preprocess(image, model.config.input)[None],
+                         train=False)[0].astype(jnp.float32)
     if expectation:
         cls = jnp.sum(jax.nn.softmax(logits) * jnp.arange(k, dtype=jnp.float32))
     else:
@@ -48,7 +50,9 @@ def qc_apply(model, variables, image: jax.Array, expectation: bool = False) -> j
 
 def qs_apply(model, variables, image: jax.Array, threshold: float | None = None) -> jax.Array:
     """q_s of one (H, W) image with ``variables`` as an explicit argument (see :func:`qc_apply`)."""
-    logits = model.apply(variables, preprocess(image, model.config.input)[None], train=False)[0]
+    # float32 head even under bfloat16 compute: q_s averages ~50k probabilities
+    logits = model.apply(variables, preprocess(image, model.config.input)[None],
+                         train=False)[0].astype(jnp.float32)
     m = jax.nn.sigmoid(logits)
     if threshold is not None:
         m = (m > threshold).astype(jnp.float32)

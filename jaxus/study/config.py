@@ -6,7 +6,7 @@ import dataclasses
 import hashlib
 import json
 
-__all__ = ["StudyConfig", "PRESETS", "preset", "config_hash"]
+__all__ = ["StudyConfig", "PRESETS", "preset", "parse_overrides", "config_hash"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,7 +107,10 @@ PRESETS: dict[str, StudyConfig] = {
         ascent_steps=10,
     ),
     # GPU, the paper's sizes: 224 px, 2290 images, RN50 + SSoP and a U-Net, 5 runs per cell.
-    "paper": StudyConfig(preset="paper"),
+    # bfloat16 compute (float32 parameters and scores): ~1.7x faster training and in-loop
+    # inference on an H100; the 10-fold CV at bfloat16 gave the Tables I/II in docs/iqe.md.
+    "paper": StudyConfig(preset="paper", classifier=(("dtype", "bfloat16"),),
+                         unet=(("dtype", "bfloat16"),)),
 }
 
 
@@ -116,6 +119,52 @@ def preset(name: str, **overrides) -> StudyConfig:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; use one of {sorted(PRESETS)}")
     return dataclasses.replace(PRESETS[name], **overrides)
+
+
+_PAIR_FIELDS = ("classifier", "unet", "classifier_train", "unet_train")
+
+
+def _tuples(v):
+    return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """``["iqe_epochs=20", 'unet={"width": 16}']`` -> ``{"iqe_epochs": 20, "unet": (("width", 16),)}``.
+
+    Each item is ``KEY=VALUE`` with KEY a :class:`StudyConfig` field and VALUE JSON (a bare word is
+    a string); lists become tuples and the network/training fields take a JSON object. The type
+    must match the preset's value (an int field accepts an int, a float field an int or a float).
+    """
+    fields = {f.name: f for f in dataclasses.fields(StudyConfig)}
+    defaults = StudyConfig()
+    out = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or key not in fields:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE with KEY one of "
+                             f"{', '.join(sorted(fields))}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        if key in _PAIR_FIELDS:
+            if not isinstance(value, dict):
+                raise ValueError(f"--set {key}=...: expected a JSON object such as "
+                                 f"'{{\"width\": 16}}', got {raw!r}")
+            value = tuple((k, _tuples(v)) for k, v in value.items())
+        else:
+            value = _tuples(value)
+            ref = getattr(defaults, key)
+            ok = (isinstance(value, type(ref)) and not (isinstance(value, bool) != isinstance(ref, bool))
+                  or isinstance(ref, float) and isinstance(value, int) and not isinstance(value, bool))
+            if not ok:
+                raise ValueError(f"--set {key}={raw}: expected a {type(ref).__name__} like "
+                                 f"{json.dumps(ref)}, got {type(value).__name__}")
+            if isinstance(ref, float):
+                value = float(value)
+        out[key] = value
+    return out
 
 
 def config_hash(d: dict) -> str:

@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Run a job longer than one 10-minute device call: `start` launches it in its own process session
+# (it survives the call's end while the machine stays warm), `wait` follows it for up to SECONDS and
+# then packs JOBDIR/out into $OUT/job.tar.gz (also when the job is still running, so every call
+# brings back what is finished so far). Chain `wait` calls within the machine's idle window.
+# Usage (repository root, on the device machine):
+#   bash experiments/device_job.sh start 'bash experiments/study_paper_gpu.sh /tmp/job/out'
+#   bash experiments/device_job.sh wait 560
+set -u
+job=/tmp/job
+case ${1:?start|wait} in
+  start)
+    mkdir -p "$job/out"
+    setsid nohup bash -c "$2; echo \$? > $job/rc" > "$job/log" 2>&1 < /dev/null &
+    echo "started pid $!"
+    shift 2
+    [ "${1:-}" = wait ] && exec bash "$0" wait "${2:-560}"
+    ;;
+  wait)
+    t0=$(date +%s)
+    while [ ! -f "$job/rc" ] && [ $(( $(date +%s) - t0 )) -lt "${2:-560}" ]; do sleep 5; done
+    [ -f "$job/rc" ] && echo "job finished rc=$(cat "$job/rc")" || echo "job still running"
+    tr '\r' '\n' < "$job/log" | grep -v '/s\]$\|s/[a-z]*\]$' | tail -40
+    tr "\r" "\n" < "$job/log" | tail -1
+    cp "$job/log" "$job/out/job.log" 2>/dev/null
+    tar czf "${OUT:-/tmp}/job.tar.gz" -C "$job" out
+    ;;
+esac
