@@ -6,6 +6,7 @@
 # skips the PNG writer. Stages are cached: rerunning the same command resumes an interrupted study.
 # Each study's report (summary, figures, timings) is copied to OUT/r<RUNS>/.
 # Usage (repository root, on the device machine): bash experiments/study_paper_gpu.sh OUT [RUNS]
+# Extra overrides: STUDY_SET='--set iqe_epochs=30' bash experiments/study_paper_gpu.sh OUT 100
 set -u
 out=${1:?output dir}
 runs=${2:-100}
@@ -16,7 +17,8 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/gpu
 for r in "$runs" 5; do
   mkdir -p "$out/r$r"
   t0=$SECONDS
-  python -m jaxus.cli study --preset paper --runs "$r" --no-png --out "$study" 2>&1 \
+  # shellcheck disable=SC2086  # STUDY_SET: extra --set KEY=VALUE overrides, word-split on purpose
+  python -m jaxus.cli study --preset paper --runs "$r" --no-png --out "$study" ${STUDY_SET:-} 2>&1 \
     | tr '\r' '\n' | grep --line-buffered -v '/s\]$\|s/[a-z]*\]$' | tee "$out/r$r/study.log"
   echo "wall (incl. start-up and cached stages): $(( SECONDS - t0 )) s" \
     | tee -a "$out/r$r/study.log"
