@@ -18,7 +18,14 @@ case ${1:?start|wait} in
     ;;
   wait)
     t0=$(date +%s)
-    while [ ! -f "$job/rc" ] && [ $(( $(date +%s) - t0 )) -lt "${2:-560}" ]; do sleep 5; done
+    n=0
+    while [ ! -f "$job/rc" ] && [ $(( $(date +%s) - t0 )) -lt "${2:-560}" ]; do
+      sleep 5; n=$((n + 1))
+      if [ $((n % 4)) = 0 ]; then  # refresh what comes back, in case the call is cut off
+        cp "$job/log" "$job/out/job.log" 2>/dev/null
+        tar czf "${OUT:-/tmp}/job.tar.gz.tmp" -C "$job" out && mv "${OUT:-/tmp}/job.tar.gz.tmp" "${OUT:-/tmp}/job.tar.gz"
+      fi
+    done
     [ -f "$job/rc" ] && echo "job finished rc=$(cat "$job/rc")" || echo "job still running"
     tr '\r' '\n' < "$job/log" | grep -v '/s\]$\|s/[a-z]*\]$' | tail -40
     tr "\r" "\n" < "$job/log" | tail -1
