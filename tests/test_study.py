@@ -222,6 +222,63 @@ def test_interrupted_study_resumes_without_recomputing(tmp_path):
     assert calls == {"dataset": 1, "iqe": 1, "dkdata": 1, "dk": 1, "bo": 2, "report": 2}
 
 
+def test_interrupted_iqe_training_resumes_at_its_last_epoch(tmp_path, monkeypatch):
+    from jaxus.iqe_flax import train
+    from jaxus.iqe_flax.estimator import load_estimator
+
+    S = 32
+    cfg = study_config.preset("quick", iqe_epochs=2, iqe_batch=8)
+    n = 16  # 2 steps per epoch
+
+    def fake_dataset(config, d, inputs, log):
+        rng = np.random.default_rng(0)
+        np.savez(d / "dataset.npz", images=rng.integers(0, 255, (n, S, S), dtype=np.uint8),
+                 masks=(rng.random((n, S, S)) > 0.7).astype(np.uint8),
+                 grades=np.arange(n) % 5 + 1, split=np.array(["train"] * n))
+
+    class Stop(Exception):
+        pass
+
+    def stop(config, d, inputs, log):
+        raise Stop
+
+    steps = {"n": 0, "crash_at": None}
+    make = train.make_train_step
+
+    def counting(*a, **k):
+        fn = make(*a, **k)
+
+        def step(*args):
+            steps["n"] += 1
+            if steps["n"] == steps["crash_at"]:
+                raise KeyboardInterrupt
+            return fn(*args)
+        return step
+
+    monkeypatch.setattr(train, "make_train_step", counting)
+    stages = {s: stop for s in pipeline.STAGES}
+    stages |= {"dataset": fake_dataset, "iqe": pipeline.stage_iqe}
+    steps["crash_at"] = 4  # the 2nd step of q_c's 2nd epoch
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.run_study(tmp_path / "a", cfg, stages=stages, log=lambda *a: None)
+    steps.update(n=0, crash_at=None)
+    with pytest.raises(Stop):  # resumes: q_c's epoch 2 (2 steps) + q_s (4 steps), then stops
+        pipeline.run_study(tmp_path / "a", cfg, stages=stages, log=lambda *a: None)
+    assert steps["n"] == 2 + 4
+    steps["n"] = 0
+    with pytest.raises(Stop):  # the same study without an interruption
+        pipeline.run_study(tmp_path / "b", cfg, stages=stages, log=lambda *a: None)
+    assert steps["n"] == 8
+    iqe = pipeline.stage_dirs(cfg)["iqe"][0]
+    assert sorted(p.name for p in (tmp_path / "a" / iqe).iterdir()) == ["DONE", "config.json", "qc",
+                                                                         "qs"]
+    for name in ("qc", "qs"):
+        _, va, meta_a = load_estimator(tmp_path / "a" / iqe / name)
+        _, vb, meta_b = load_estimator(tmp_path / "b" / iqe / name)
+        jax.tree.map(np.testing.assert_array_equal, va, vb)  # resumed = uninterrupted, bit for bit
+        assert meta_a["history"] == meta_b["history"]
+
+
 TINY = dict(image_size=16, n_images=25, iqe_epochs=1, iqe_batch=8, dk_per_phantom=20,
             dk_max_epochs=5, dk_hidden=(8, 8), runs=2, n_steps=2, n_init=2, n_candidates=16,
             n_starts=2, ascent_steps=2, physics_steps=20, gt_chunk=16,

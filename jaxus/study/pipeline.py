@@ -4,7 +4,9 @@ Each stage writes into ``OUT/<stage>-<hash>/`` where the hash covers the stage's
 the hashes of the stages it reads; ``config.json`` (those settings) is written first and
 ``DONE`` (timing) last. A stage whose ``DONE`` exists is skipped, so a rerun of an interrupted
 study resumes at the first unfinished stage, and changing a setting recomputes only the stages
-that depend on it. This module is the thin shell (files, progress bars, clocks) around the pure
+that depend on it. Inside the unfinished stage only ``*-checkpoint`` entries survive the restart:
+the IQE stage checkpoints every epoch, so an interrupted 100-epoch training resumes at its last
+finished epoch. This module is the thin shell (files, progress bars, clocks) around the pure
 core in ``jaxus.study.loop`` / ``jaxus.study.report``.
 """
 
@@ -44,6 +46,9 @@ STAGE_FIELDS = {
 UPSTREAM = {"dataset": (), "iqe": ("dataset",), "dkdata": ("iqe",), "dk": ("dkdata",),
             "bo": ("iqe", "dk"), "report": ("bo", "dkdata", "dk")}
 _SEED_OFFSET = {s: i for i, s in enumerate(STAGES)}
+# entries of an unfinished stage directory that survive a restart: a stage that writes them (the
+# IQE training checkpoints, one per epoch) resumes from them instead of starting over
+RESUMABLE_SUFFIX = "-checkpoint"
 SCAN_BATCH = 256  # fixed batch of the dataset / DK-data scans (one compile, reused)
 
 
@@ -169,12 +174,15 @@ def stage_iqe(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None
         cfg = estimator.default_config(kind, **over)
         model = estimator.build_model(kind, cfg)
         t0 = time.perf_counter()
+        # a checkpoint per epoch: an interrupted stage resumes (run_study keeps *-checkpoint)
         variables, hist = train.fit(model, arrays.images, targets, tcfg,
-                                    ckpt_dir=d / f"{name}-checkpoint", desc=f"iqe {name} ({kind})")
+                                    ckpt_dir=d / f"{name}{RESUMABLE_SUFFIX}",
+                                    desc=f"iqe {name} ({kind})")
         estimator.save_estimator(d / name, kind, cfg, variables,
                                  train_config=dataclasses.asdict(tcfg), history=hist,
                                  n_images=len(arrays), seconds=time.perf_counter() - t0)
-        shutil.rmtree(d / f"{name}-checkpoint", ignore_errors=True)
+    for name in ("qc", "qs"):  # only once both are saved (a finished checkpoint resumes in no time)
+        shutil.rmtree(d / f"{name}{RESUMABLE_SUFFIX}", ignore_errors=True)
 
 
 def _load_iqes(d: Path):
@@ -332,12 +340,19 @@ def run_study(out, config: StudyConfig, *, log: Callable = print, stages=None) -
             result[s] = {"dir": str(d), "seconds": info["seconds"], "cached": True}
             log(f"[{s}] cached: {d} ({info['seconds']:.1f} s when computed)")
             continue
-        if d.exists():
-            shutil.rmtree(d)  # a half-written stage from an interrupted run
-        d.mkdir(parents=True)
+        kept = []
+        if d.exists():  # a half-written stage from an interrupted run: keep only its checkpoints
+            for p in d.iterdir():
+                if p.name.endswith(RESUMABLE_SUFFIX):
+                    kept.append(p.name)
+                elif p.is_dir():
+                    shutil.rmtree(p)
+                else:
+                    p.unlink()
+        d.mkdir(parents=True, exist_ok=True)
         (d / "config.json").write_text(json.dumps({"stage": s, **scfg, "study": config.to_dict()},
                                                   indent=2, default=str))
-        log(f"[{s}] running -> {d}")
+        log(f"[{s}] running -> {d}" + (f" (resuming from {', '.join(sorted(kept))})" if kept else ""))
         t0 = time.perf_counter()
         inputs = {u: out / dirs[u][0] for u in UPSTREAM[s]}
         stages[s](config, d, inputs, log)
