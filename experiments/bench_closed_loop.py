@@ -26,10 +26,14 @@ def main(argv=None):
     ap.add_argument("--runs", type=int, default=10, help="runs per (feedback, phantom) cell")
     ap.add_argument("--kernel", choices=["rbf", "deep"], default="deep")
     ap.add_argument("--steps", type=int, default=50)
+    ap.add_argument("--dtype", default="bfloat16", choices=["float32", "bfloat16"],
+                    help="IQE compute dtype (the paper preset's: bfloat16)")
+    ap.add_argument("--repeats", type=int, default=2, help="timed runs after the compile")
     ap.add_argument("--out")
     args = ap.parse_args(argv)
-    mc = estimator.build_model("classifier-ssop")
-    ms = estimator.build_model("unet")
+    mc = estimator.build_model("classifier-ssop",
+                               estimator.default_config("classifier-ssop", dtype=args.dtype))
+    ms = estimator.build_model("unet", estimator.default_config("unet", dtype=args.dtype))
     variables = {"qc": estimator.init_variables(mc, 0), "qs": estimator.init_variables(ms, 1)}
     dk = deep_kernel.init(jax.random.PRNGKey(2))
     dk_params = jax.tree.map(lambda a: jnp.stack([a, a]), dk)
@@ -43,12 +47,12 @@ def main(argv=None):
     t1 = time.perf_counter()
     print(f"compile {t1 - t0:.1f} s", flush=True)
     times = []
-    for _ in range(2):
+    for _ in range(args.repeats):
         t2 = time.perf_counter()
         tr = jax.block_until_ready(compiled(keys, phantoms, fbs, variables, dk_params))
         times.append(time.perf_counter() - t2)
     res = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "kernel": args.kernel,
-           "runs": F * P * R, "steps": args.steps, "compile_s": t1 - t0, "run_s": times,
+           "runs": F * P * R, "steps": args.steps, "dtype": args.dtype, "compile_s": t1 - t0, "run_s": times,
            "finite": bool(jnp.all(jnp.isfinite(tr.qualities)))}
     print(json.dumps(res), flush=True)
     if args.out:
