@@ -81,6 +81,28 @@ def test_settled_force_matches_command_within_1pct():
     assert np.all(np.asarray(st.speed) < 1e-2)
 
 
+def test_capped_solver_settles_like_mujocos_defaults(monkeypatch):
+    # the capped Newton solver (contact.SOLVER_ITERATIONS) against MuJoCo's 100 / 50 iterations
+    from jaxus.phantom import contact
+
+    poses = jnp.asarray(space.latin_hypercube(jax.random.key(11), 24))
+    names = [NAMES[i % 3] for i in range(24)]
+    phs = stack_phantoms([PHANTOMS[n] for n in names])
+
+    def settle_all():
+        f = jax.vmap(lambda ph, p: contact.settle(ph, p, steps=60, timestep=0.006))
+        return jax.jit(f)(phs, poses)
+
+    capped = settle_all()
+    original = contact.mjx_model
+    monkeypatch.setattr(contact, "mjx_model", lambda: original(100, 50))
+    full = settle_all()
+    assert contact.mjx_model().opt.iterations == 100
+    for field in ("force", "slide", "contact_fraction"):
+        np.testing.assert_allclose(np.asarray(getattr(capped, field)),
+                                   np.asarray(getattr(full, field)), rtol=1e-4, atol=1e-6)
+
+
 def test_indentation_grows_with_force_and_is_a_few_mm():
     forces = np.linspace(5.0, 20.0, 16)
     rng = np.random.default_rng(1)
