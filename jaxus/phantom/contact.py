@@ -130,7 +130,7 @@ def quaternion(roll: jax.Array, pitch: jax.Array, yaw: jax.Array) -> jax.Array:
 # while-loops; under vmap every lane waits for the slowest, and on a GPU each loop trip costs a
 # host round trip. This scene (one capsule on a plane) converges in <= 2: on 768 LHS poses of
 # P0/P1/P2 at both presets' step sizes the settled force, slide and contact fraction are bit-identical
-# to the defaults' and settling is 2.7x faster on the 2-core CPU (tests/test_phantom.py checks it).
+# to the defaults' and settling is ~2.5x faster on the 2-core CPU (tests/test_phantom.py checks it).
 SOLVER_ITERATIONS = 2
 LS_ITERATIONS = 8
 
