@@ -34,7 +34,10 @@ def main(argv=None):
             contact.mjx_model = lambda it=it, ls=ls: original(it, ls)
             for p in ("P0", "P1", "P2"):
                 ph = PHANTOMS[p]
-                f = jax.jit(jax.vmap(lambda q, ph=ph: contact.settle(ph, q, steps=steps, timestep=dt)))
+                def one(q, ph=ph, n=steps, h=dt):
+                    return contact.settle(ph, q, steps=n, timestep=h)
+
+                f = jax.jit(jax.vmap(one))
                 jax.block_until_ready(f(poses))
                 t0 = time.perf_counter()
                 res[name, p] = jax.block_until_ready(f(poses))
