@@ -10,11 +10,15 @@ set -u
 job=/tmp/job
 case ${1:?start|wait} in
   start)
-    mkdir -p "$job/out"
-    setsid nohup bash -c "$2; echo \$? > $job/rc" > "$job/log" 2>&1 < /dev/null &
+    if [ -f "$job/pid" ] && [ ! -f "$job/rc" ] && kill -0 "$(cat "$job/pid")" 2>/dev/null; then
+      echo "a job is still running (pid $(cat "$job/pid")); wait for it first"; exit 1
+    fi
+    rm -rf "$job" && mkdir -p "$job/out"
+    setsid nohup bash -c "( $2 ); echo \$? > $job/rc" > "$job/log" 2>&1 < /dev/null &
+    echo $! > "$job/pid"
     echo "started pid $!"
     shift 2
-    [ "${1:-}" = wait ] && exec bash "$0" wait "${2:-560}"
+    if [ "${1:-}" = wait ]; then exec bash "$0" wait "${2:-560}"; fi
     ;;
   wait)
     t0=$(date +%s)

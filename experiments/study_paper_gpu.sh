@@ -7,7 +7,10 @@
 # Each study's report (summary, figures, timings) is copied to OUT/r<RUNS>/.
 # Usage (repository root, on the device machine): bash experiments/study_paper_gpu.sh OUT [RUNS]
 # Extra overrides: STUDY_SET='--set iqe_epochs=30' bash experiments/study_paper_gpu.sh OUT 100
-set -u
+# (STUDY_SET is word-split: write JSON values without spaces, e.g. --set unet={"width":16}).
+# Exits with the first failing study's status.
+set -uo pipefail
+status=0
 out=${1:?output dir}
 runs=${2:-100}
 study=${STUDY_DIR:-/tmp/study}
@@ -17,17 +20,20 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/gpu
 for r in "$runs" 5; do
   mkdir -p "$out/r$r"
   t0=$SECONDS
+  set -f  # no globbing of STUDY_SET's JSON
   # shellcheck disable=SC2086  # STUDY_SET: extra --set KEY=VALUE overrides, word-split on purpose
   python -m jaxus.cli study --preset paper --runs "$r" --no-png --out "$study" ${STUDY_SET:-} 2>&1 \
     | tr '\r' '\n' | grep --line-buffered -v '/s\]$\|s/[a-z]*\]$' | tee "$out/r$r/study.log"
+  rc=${PIPESTATUS[0]}
+  set +f
+  if [ "$rc" != 0 ]; then echo "study --runs $r failed: rc=$rc" | tee -a "$out/r$r/study.log"; status=$rc; break; fi
   echo "wall (incl. start-up and cached stages): $(( SECONDS - t0 )) s" \
     | tee -a "$out/r$r/study.log"
   cp "$study"/*.json "$study"/*.md "$study"/*.csv "$study"/*.png "$out/r$r/" 2>/dev/null
-  for d in "$study"/bo-*; do
-    [ "$(python -c "import json;print(json.load(open('$d/config.json'))['runs'])")" = "$r" ] \
-      && cp "$d/timing.json" "$out/r$r/timing.json" && cp "$d/traces.npz" "$out/r$r/traces.npz"
-  done
+  bo=$(python -c "import json; print(json.load(open('$study/stages.json'))['bo']['dir'])")
+  cp "$bo/timing.json" "$bo/traces.npz" "$out/r$r/"  # this study's BO stage (from stages.json)
 done
 cp "$study"/dk-*/curves.npz "$study"/dkdata-*/dkdata.npz "$out/" 2>/dev/null
 for q in qc qs; do cp "$study"/iqe-*/$q/meta.json "$out/iqe_${q}_meta.json" 2>/dev/null; done
 ls -la "$study"/*/ > "$out/tree.txt"
+exit "$status"

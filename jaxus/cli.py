@@ -180,18 +180,18 @@ def _run_study(args) -> int:
     from jaxus.study.config import parse_overrides
 
     try:
-        over = parse_overrides(args.set)
+        over = parse_overrides(args.set, preset(args.preset))
+        if args.seed is not None:
+            over["seed"] = args.seed
+        if args.runs is not None:
+            over["runs"] = args.runs
+        if args.steps is not None:
+            over["n_steps"] = args.steps
+        if args.no_png:
+            over["write_png"] = False
+        config = preset(args.preset, **over)
     except ValueError as e:
         raise SystemExit(f"jaxus study: {e}") from None
-    if args.seed is not None:
-        over["seed"] = args.seed
-    if args.runs is not None:
-        over["runs"] = args.runs
-    if args.steps is not None:
-        over["n_steps"] = args.steps
-    if args.no_png:
-        over["write_png"] = False
-    config = preset(args.preset, **over)
     result = run_study(args.out, config)
     print("\nwall time per stage (s):")
     for s, r in result.items():

@@ -115,23 +115,30 @@ def test_overrides_parse_validate_and_rehash():
     over = study_config.parse_overrides(
         ["iqe_epochs=7", 'unet={"width": 16, "dtype": "bfloat16"}', "timestep=1",
          'phantoms=["P0", "P2"]'])
-    assert over == {"iqe_epochs": 7, "unet": (("width", 16), ("dtype", "bfloat16")),
+    assert over == {"iqe_epochs": 7, "unet": (("dtype", "bfloat16"), ("width", 16)),
                     "timestep": 1.0, "phantoms": ("P0", "P2")}
+    # a network override merges into the preset's entries instead of replacing them
+    quick = study_config.preset("quick")
+    merged = study_config.parse_overrides(['classifier={"width": 16}'], quick)["classifier"]
+    assert dict(merged) == {**dict(quick.classifier), "width": 16}
     cfg = study_config.preset("paper", **over)
     base = pipeline.stage_dirs(study_config.preset("paper"))
     new = pipeline.stage_dirs(cfg)
     assert new["dataset"][0] != base["dataset"][0]  # timestep changed the simulation
     for bad, says in (("iqe_epochs=2.5", "int"), ("nope=1", "iqe_epochs"), ("unet=3", "JSON object"),
-                      ("write_png=1", "bool"), ("runs", "KEY=VALUE")):
+                      ("write_png=1", "bool"), ("runs", "KEY=VALUE"),
+                      ('unet={"widht": 16}', "widht"), ('phantoms=["P9"]', "P9"),
+                      ("runs=0", "runs")):
         with pytest.raises(ValueError, match=says):
-            study_config.parse_overrides([bad])
+            study_config.preset("paper", **study_config.parse_overrides([bad]))
 
 
 def test_cli_refuses_a_bad_override_before_any_work(tmp_path, capsys):
     from jaxus.cli import main
 
-    with pytest.raises(SystemExit, match="n_step"):
-        main(["study", "--out", str(tmp_path / "s"), "--set", "n_step=3"])
+    for bad, says in (("n_step=3", "n_step"), ("runs=0", "runs")):
+        with pytest.raises(SystemExit, match=says):  # --fast-compile off: leave XLA_FLAGS alone
+            main(["study", "--out", str(tmp_path / "s"), "--fast-compile", "off", "--set", bad])
     assert not (tmp_path / "s").exists()
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 
 __all__ = ["StudyConfig", "PRESETS", "preset", "parse_overrides", "config_hash"]
 
@@ -76,6 +77,18 @@ class StudyConfig:
             raise ValueError(f"unknown kernel(s) {sorted(bad)}; use rbf, deep")
         if self.runs < 1 or self.n_steps < 1 or self.n_init < 1:
             raise ValueError("need runs, n_steps, n_init >= 1")
+        from jaxus.phantom.phantoms import PHANTOMS
+
+        for name in ("phantoms", "dk_phantoms", "dataset_phantoms"):
+            bad = set(getattr(self, name)) - set(PHANTOMS)
+            if bad or not getattr(self, name):
+                raise ValueError(f"{name}: unknown or no phantom(s) {sorted(bad)}; use some of "
+                                 f"{', '.join(sorted(PHANTOMS))}")
+        if not (math.isfinite(self.timestep) and self.timestep > 0) or self.physics_steps < 1:
+            raise ValueError(f"need timestep > 0 (got {self.timestep}) and physics_steps >= 1 "
+                             f"(got {self.physics_steps})")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
 
     def to_dict(self) -> dict:
         return json.loads(json.dumps(dataclasses.asdict(self)))
@@ -128,15 +141,28 @@ def _tuples(v):
     return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
 
 
-def parse_overrides(items: list[str]) -> dict:
-    """``["iqe_epochs=20", 'unet={"width": 16}']`` -> ``{"iqe_epochs": 20, "unet": (("width", 16),)}``.
+def _pair_field_keys(key: str) -> set[str]:
+    """The keys a network/training override may name: the fields of the config it overrides."""
+    from jaxus.iqe_flax.resnet import ClassifierConfig
+    from jaxus.iqe_flax.train import TrainConfig
+    from jaxus.iqe_flax.unet import UNetConfig
+
+    cls = {"classifier": ClassifierConfig, "unet": UNetConfig}.get(key, TrainConfig)
+    return {f.name for f in dataclasses.fields(cls)} - {"input"}  # input follows image_size/channels
+
+
+def parse_overrides(items: list[str], base: StudyConfig | None = None) -> dict:
+    """``["iqe_epochs=20", 'unet={"width": 16}']`` -> ``{"iqe_epochs": 20, "unet": (...)}``.
 
     Each item is ``KEY=VALUE`` with KEY a :class:`StudyConfig` field and VALUE JSON (a bare word is
-    a string); lists become tuples and the network/training fields take a JSON object. The type
-    must match the preset's value (an int field accepts an int, a float field an int or a float).
+    a string); lists become tuples. The type must match ``base``'s value (default: the paper
+    preset's; an int field accepts an int, a float field an int or a float). The network/training
+    fields (``classifier``, ``unet``, ``classifier_train``, ``unet_train``) take a JSON object
+    whose keys must be fields of the config they override; it is merged into ``base``'s entries,
+    so ``unet={"width": 16}`` on the paper preset keeps its ``dtype``.
     """
-    fields = {f.name: f for f in dataclasses.fields(StudyConfig)}
-    defaults = StudyConfig()
+    fields = {f.name for f in dataclasses.fields(StudyConfig)}
+    base = PRESETS["paper"] if base is None else base
     out = {}
     for item in items:
         key, sep, raw = item.partition("=")
@@ -152,14 +178,20 @@ def parse_overrides(items: list[str]) -> dict:
             if not isinstance(value, dict):
                 raise ValueError(f"--set {key}=...: expected a JSON object such as "
                                  f"'{{\"width\": 16}}', got {raw!r}")
-            value = tuple((k, _tuples(v)) for k, v in value.items())
+            bad = set(value) - _pair_field_keys(key)
+            if bad:
+                raise ValueError(f"--set {key}=...: unknown key(s) {sorted(bad)}; allowed: "
+                                 f"{', '.join(sorted(_pair_field_keys(key)))}")
+            merged = {**dict(out.get(key, getattr(base, key))),
+                      **{k: _tuples(v) for k, v in value.items()}}
+            value = tuple(merged.items())
         else:
             value = _tuples(value)
-            ref = getattr(defaults, key)
+            ref = getattr(base, key)
             ok = (isinstance(value, type(ref)) and not (isinstance(value, bool) != isinstance(ref, bool))
                   or isinstance(ref, float) and isinstance(value, int) and not isinstance(value, bool))
             if not ok:
-                raise ValueError(f"--set {key}={raw}: expected a {type(ref).__name__} like "
+                raise ValueError(f"--set {key}={raw}: expected {type(ref).__name__} like "
                                  f"{json.dumps(ref)}, got {type(value).__name__}")
             if isinstance(ref, float):
                 value = float(value)

@@ -174,15 +174,15 @@ def stage_iqe(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None
         cfg = estimator.default_config(kind, **over)
         model = estimator.build_model(kind, cfg)
         t0 = time.perf_counter()
-        # a checkpoint per epoch: an interrupted stage resumes (run_study keeps *-checkpoint)
+        # a checkpoint per epoch: an interrupted stage resumes (run_study keeps *-checkpoint
+        # entries until DONE is written)
         variables, hist = train.fit(model, arrays.images, targets, tcfg,
                                     ckpt_dir=d / f"{name}{RESUMABLE_SUFFIX}",
                                     desc=f"iqe {name} ({kind})")
         estimator.save_estimator(d / name, kind, cfg, variables,
                                  train_config=dataclasses.asdict(tcfg), history=hist,
                                  n_images=len(arrays), seconds=time.perf_counter() - t0)
-    for name in ("qc", "qs"):  # only once both are saved (a finished checkpoint resumes in no time)
-        shutil.rmtree(d / f"{name}{RESUMABLE_SUFFIX}", ignore_errors=True)
+
 
 
 def _load_iqes(d: Path):
@@ -360,6 +360,8 @@ def run_study(out, config: StudyConfig, *, log: Callable = print, stages=None) -
         done.write_text(json.dumps({"seconds": sec, "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ",
                                                                                time.gmtime()),
                                     "machine": _machine()}))
+        for p in d.glob(f"*{RESUMABLE_SUFFIX}"):  # resumable state is no longer needed
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
         result[s] = {"dir": str(d), "seconds": sec, "cached": False}
         log(f"[{s}] done in {sec:.1f} s")
     (out / "stages.json").write_text(json.dumps(result, indent=2))
