@@ -173,8 +173,11 @@ def _train_step(model, cfg: TrainConfig, steps_per_epoch: int, segmentation: boo
 
 
 def _save_checkpoint(ckpt_dir: Path, state: TrainState, progress: dict) -> None:
+    # state first, progress second, each replaced atomically; a kill between the two leaves a
+    # state one epoch ahead of progress.json, which _load_checkpoint detects by the step count
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     blob = serialization.to_bytes(jax.device_get(state))
+    progress = {**progress, "step": int(state.step)}
     for name, data, mode in (("state.msgpack", blob, "wb"),
                              ("progress.json", json.dumps(progress), "w")):
         tmp = ckpt_dir / (name + ".tmp")
@@ -188,7 +191,12 @@ def _load_checkpoint(ckpt_dir: Path, template: TrainState):
     if not (sf.is_file() and pf.is_file()):
         return None
     state = serialization.from_bytes(template, sf.read_bytes())
-    return jax.tree.map(jnp.asarray, state), json.loads(pf.read_text())
+    progress = json.loads(pf.read_text())
+    if "step" in progress and int(state.step) != progress["step"]:
+        raise RuntimeError(f"{ckpt_dir}: state.msgpack (step {int(state.step)}) and progress.json "
+                           f"(step {progress['step']}) disagree (interrupted while saving); delete "
+                           "the directory to restart training")
+    return jax.tree.map(jnp.asarray, state), progress
 
 
 def fit(model, images: np.ndarray, targets: np.ndarray, cfg: TrainConfig, *,
