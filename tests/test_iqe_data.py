@@ -137,6 +137,11 @@ def test_resume_gives_the_same_numbers(ds, tmp_path):
     for x, y in zip(np.concatenate([np.ravel(t) for t in _leaves(v_resumed)]),
                     np.concatenate([np.ravel(t) for t in _leaves(v_straight)]), strict=True):
         assert abs(x - y) <= 1e-5 + 1e-4 * abs(y)
+    # a kill between writing state.msgpack and progress.json leaves them one epoch apart: refused
+    prog = json.loads((tmp_path / "ck" / "progress.json").read_text())
+    (tmp_path / "ck" / "progress.json").write_text(json.dumps({**prog, "epoch": 2, "step": 1}))
+    with pytest.raises(RuntimeError, match="disagree"):
+        train.fit(m, a.images, a.grades, cfg3, ckpt_dir=tmp_path / "ck", progress=False)
 
 
 def _leaves(tree):
