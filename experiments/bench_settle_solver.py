@@ -1,8 +1,14 @@
-"""MJX settle with MuJoCo's default Newton-solver limits (100 iterations, 50 line-search steps) vs
-the caps `jaxus.phantom.contact` uses: run time per batch and the largest differences in the
-settled force, slide and contact fraction over LHS poses of P0/P1/P2.
+"""MJX settle accuracy and speed over LHS poses of the phantoms, in two sweeps.
+
+``--sweep solver`` (default): MuJoCo's default Newton-solver limits (100 iterations, 50 line-search
+steps) vs the caps `jaxus.phantom.contact` uses, at both presets' step counts: run time per batch
+and the largest differences from the defaults in the settled force, slide and contact fraction.
+``--sweep steps``: how many 4-ms steps the settle needs from its surface start: the settled
+force's largest relative error against the commanded f_z, and the largest slide /
+contact-fraction differences from the 100-step result.
 
     PYTHONPATH=. python experiments/bench_settle_solver.py --n 256 --out settle_solver.json
+    PYTHONPATH=. python experiments/bench_settle_solver.py --sweep steps --out settle_steps.json
 """
 
 from __future__ import annotations
@@ -20,39 +26,64 @@ from jaxus.phantom import PHANTOMS, contact
 SETTINGS = {"default_100_50": (100, 50), "capped_2_8": (2, 8), "capped_1_4": (1, 4)}
 
 
+def settle_timed(phantom, poses, steps: int, timestep: float, solver=None):
+    """``(ContactState of every pose, seconds of the second, compiled call)``; ``solver`` =
+    ``(iterations, ls_iterations)`` or None for the project's caps."""
+    original = contact.mjx_model
+    if solver is not None:
+        contact.mjx_model = lambda: original(*solver)
+    try:
+        f = jax.jit(jax.vmap(lambda q: contact.settle(phantom, q, steps=steps, timestep=timestep)))
+        jax.block_until_ready(f(poses))
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(f(poses))
+        return out, time.perf_counter() - t0
+    finally:
+        contact.mjx_model = original
+
+
+def max_abs_diff(a, b, field: str) -> float:
+    return float(jnp.max(jnp.abs(getattr(a, field) - getattr(b, field))))
+
+
+def sweep_solver(poses, n: int) -> list[dict]:
+    rows = []
+    for steps, dt in ((100, 0.004), (60, 0.006)):  # the paper and quick presets
+        res = {(name, p): settle_timed(PHANTOMS[p], poses, steps, dt, solver)
+               for name, solver in SETTINGS.items() for p in ("P0", "P1", "P2")}
+        for (name, p), (d, sec) in res.items():
+            r = res["default_100_50", p][0]
+            rows.append({"steps": steps, "timestep": dt, "solver": name, "phantom": p, "poses": n,
+                         "run_s": sec,
+                         **{f"max_abs_diff_{f}": max_abs_diff(d, r, f)
+                            for f in ("force", "slide", "contact_fraction")}})
+    return rows
+
+
+def sweep_steps(poses, n: int, timestep: float = 0.004) -> list[dict]:
+    rows = []
+    for p in ("P0", "P2"):
+        ref = settle_timed(PHANTOMS[p], poses, 100, timestep)[0]
+        for steps in (20, 30, 40, 50, 60, 80, 100):
+            s = settle_timed(PHANTOMS[p], poses, steps, timestep)[0]
+            rel = jnp.max(jnp.abs(s.force - poses[:, 2]) / poses[:, 2])
+            rows.append({"phantom": p, "steps": steps, "timestep": timestep, "poses": n,
+                         "max_rel_force_error": float(rel),
+                         "max_abs_diff_slide_m": max_abs_diff(s, ref, "slide"),
+                         "max_abs_diff_contact_fraction": max_abs_diff(s, ref, "contact_fraction")})
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sweep", choices=["solver", "steps"], default="solver")
     ap.add_argument("--n", type=int, default=256, help="poses per phantom")
     ap.add_argument("--out")
     args = ap.parse_args(argv)
     poses = space.latin_hypercube(jax.random.PRNGKey(1), args.n)
-    original = contact.mjx_model
-    rows = []
-    for steps, dt in ((100, 0.004), (60, 0.006)):  # the paper and quick presets
-        res = {}
-        for name, (it, ls) in SETTINGS.items():
-            contact.mjx_model = lambda it=it, ls=ls: original(it, ls)
-            for p in ("P0", "P1", "P2"):
-                ph = PHANTOMS[p]
-                def one(q, ph=ph, n=steps, h=dt):
-                    return contact.settle(ph, q, steps=n, timestep=h)
-
-                f = jax.jit(jax.vmap(one))
-                jax.block_until_ready(f(poses))
-                t0 = time.perf_counter()
-                res[name, p] = jax.block_until_ready(f(poses))
-                res[name, p, "s"] = time.perf_counter() - t0
-        for name in SETTINGS:
-            for p in ("P0", "P1", "P2"):
-                d, r = res[name, p], res["default_100_50", p]
-                row = {"steps": steps, "timestep": dt, "solver": name, "phantom": p, "poses": args.n,
-                       "run_s": res[name, p, "s"]}
-                for field in ("force", "slide", "contact_fraction"):
-                    row[f"max_abs_diff_{field}"] = float(jnp.max(jnp.abs(getattr(d, field)
-                                                                         - getattr(r, field))))
-                rows.append(row)
-                print(json.dumps(row), flush=True)
-    contact.mjx_model = original
+    rows = (sweep_solver if args.sweep == "solver" else sweep_steps)(poses, args.n)
+    for row in rows:
+        print(json.dumps(row))
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"device": jax.devices()[0].device_kind, "jax": jax.__version__, "rows": rows},

@@ -319,6 +319,10 @@ STAGE_FUNCS = {"dataset": stage_dataset, "iqe": stage_iqe, "dkdata": stage_dkdat
                "bo": stage_bo, "report": stage_report}
 
 
+def _remove(path: Path) -> None:
+    shutil.rmtree(path) if path.is_dir() else path.unlink()
+
+
 def run_study(out, config: StudyConfig, *, log: Callable = print, stages=None) -> dict:
     """Run (or resume) the study under ``out``; returns ``{stage: {"dir", "seconds", "cached"}}``.
 
@@ -345,10 +349,8 @@ def run_study(out, config: StudyConfig, *, log: Callable = print, stages=None) -
             for p in d.iterdir():
                 if p.name.endswith(RESUMABLE_SUFFIX):
                     kept.append(p.name)
-                elif p.is_dir():
-                    shutil.rmtree(p)
                 else:
-                    p.unlink()
+                    _remove(p)
         d.mkdir(parents=True, exist_ok=True)
         (d / "config.json").write_text(json.dumps({"stage": s, **scfg, "study": config.to_dict()},
                                                   indent=2, default=str))
@@ -361,7 +363,7 @@ def run_study(out, config: StudyConfig, *, log: Callable = print, stages=None) -
                                                                                time.gmtime()),
                                     "machine": _machine()}))
         for p in d.glob(f"*{RESUMABLE_SUFFIX}"):  # resumable state is no longer needed
-            shutil.rmtree(p) if p.is_dir() else p.unlink()
+            _remove(p)
         result[s] = {"dir": str(d), "seconds": sec, "cached": False}
         log(f"[{s}] done in {sec:.1f} s")
     (out / "stages.json").write_text(json.dumps(result, indent=2))
