@@ -81,7 +81,8 @@ def test_settled_force_matches_command_within_1pct():
     assert np.all(np.asarray(st.speed) < 1e-2)
 
 
-def test_capped_solver_settles_like_mujocos_defaults(monkeypatch):
+@pytest.mark.parametrize("method", ["equilibrium", "dynamic"])
+def test_capped_solver_settles_like_mujocos_defaults(monkeypatch, method):
     # the capped Newton solver (contact.SOLVER_ITERATIONS) against MuJoCo's 100 / 50 iterations
     from jaxus.phantom import contact
 
@@ -90,7 +91,7 @@ def test_capped_solver_settles_like_mujocos_defaults(monkeypatch):
     phs = stack_phantoms([PHANTOMS[n] for n in names])
 
     def settle_all():
-        f = jax.vmap(lambda ph, p: contact.settle(ph, p, steps=60, timestep=0.006))
+        f = jax.vmap(lambda ph, p: contact.settle(ph, p, method=method, steps=60, timestep=0.006))
         return jax.jit(f)(phs, poses)
 
     capped = settle_all()
@@ -98,9 +99,39 @@ def test_capped_solver_settles_like_mujocos_defaults(monkeypatch):
     monkeypatch.setattr(contact, "mjx_model", lambda: original(100, 50))
     full = settle_all()
     assert contact.mjx_model().opt.iterations == 100
+    # the equilibrium's root search amplifies the capped solver's ~1e-4 force noise a little
+    rtol = 1e-4 if method == "dynamic" else 2e-3
     for field in ("force", "slide", "contact_fraction"):
         np.testing.assert_allclose(np.asarray(getattr(capped, field)),
-                                   np.asarray(getattr(full, field)), rtol=1e-4, atol=1e-6)
+                                   np.asarray(getattr(full, field)), rtol=rtol, atol=1e-6)
+
+
+def test_equilibrium_settle_is_where_mujoco_comes_to_rest():
+    # Independent oracle: MuJoCo's C simulator (default solver, 100 Newton iterations) run in time
+    # for 2 s from the same start, one pose at a time, against the MJX root search.
+    import mujoco
+
+    from jaxus.phantom import contact
+
+    poses = np.asarray(space.latin_hypercube(jax.random.key(5), 9))
+    names = [NAMES[i % 3] for i in range(9)]
+    eq = jax.jit(jax.vmap(contact.settle))(stack_phantoms([PHANTOMS[n] for n in names]),
+                                           jnp.asarray(poses))
+    m = mujoco.MjModel.from_xml_string(contact.SCENE_XML)
+    d = mujoco.MjData(m)
+    for i, (name, (x, y, f_z, roll, pitch, yaw)) in enumerate(zip(names, poses)):
+        m.body_pos[1] = [x, y, 0.0]
+        m.body_quat[1] = np.asarray(contact.quaternion(roll, pitch, yaw))
+        m.geom_solref[:] = [float(PHANTOMS[name].contact_timeconst), 1.0]
+        mujoco.mj_resetData(m, d)
+        d.ctrl[0] = f_z
+        d.qpos[0] = float(eq.slide[i]) - 2e-3  # 2 mm above the rest found by MJX
+        for _ in range(1000):
+            mujoco.mj_step(m, d)
+        assert abs(d.qvel[0]) < 1e-5, d.qvel[0]
+        assert abs(-d.qfrc_constraint[0] - f_z) < 1e-3 * f_z
+        assert abs(d.qpos[0] - float(eq.slide[i])) < 2e-5, (d.qpos[0], float(eq.slide[i]))
+        np.testing.assert_allclose(float(eq.force[i]), f_z, rtol=2e-3)
 
 
 def test_indentation_grows_with_force_and_is_a_few_mm():

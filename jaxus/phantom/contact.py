@@ -40,6 +40,7 @@ __all__ = [
     "quaternion",
     "mjx_model",
     "settle",
+    "SETTLE_METHODS",
     "element_height",
     "coupling",
 ]
@@ -167,24 +168,42 @@ def coupling(apex: jax.Array, rot: jax.Array, theta: jax.Array, n_elevation: int
     return jnp.mean(jax.nn.sigmoid((COUPLING_TOLERANCE - h) / COUPLING_SOFTNESS), axis=-1)
 
 
+SETTLE_METHODS = ("equilibrium", "dynamic")
+EQUILIBRIUM_ITERATIONS = 12
+EQUILIBRIUM_BRACKET = 0.02  # m: slide travel below the surface start that the root search covers
+
+
 def settle(
     phantom: Phantom,
     pose: jax.Array,
     *,
+    method: str = "equilibrium",
+    iterations: int = EQUILIBRIUM_ITERATIONS,
     steps: int = 200,
     timestep: float = 0.002,
     fan_half_angle: float = 0.7,
 ) -> ContactState:
     """Settle the probe at ``pose = [x, y, f_z, roll, pitch, yaw]`` (6,) on ``phantom``.
 
-    Runs ``steps`` MJX steps (``lax.fori_loop``) of the scene with the carriage at ``(x, y, 0)``
-    and orientation :func:`rotation`, the motor at ``ctrl = f_z``, starting with the lowest face
-    point on the surface at rest. Pure and vmappable over ``phantom`` and ``pose``.
+    The carriage is at ``(x, y, 0)`` with orientation :func:`rotation`, the motor at
+    ``ctrl = f_z``; the slide starts with the lowest face point on the surface. Two methods give
+    the same rest state:
 
-    ``fan_half_angle`` (rad) bounds the arc over which ``contact_fraction`` is measured.
+    * ``"equilibrium"`` (default): the slide position ``q*`` where the probe is at rest, i.e. the
+      root of the net slide force ``g(q) = f_z + qfrc_constraint(q)`` at zero velocity
+      (``mjx.forward``; ``g`` decreases with depth), found by ``iterations`` Illinois
+      (regula-falsi) steps on the bracket [surface, surface + 20 mm]: ``1 + iterations`` MJX
+      calls. With 12 iterations the force matches ``f_z`` to ~0.1 %, the capped solver's floor.
+    * ``"dynamic"``: ``steps`` MJX time steps of ``timestep`` (``lax.fori_loop``), the force loop
+      run in time; the critically damped slide settles in ~0.3 s.
+
+    Pure and vmappable over ``phantom`` and ``pose``. ``fan_half_angle`` (rad) bounds the arc
+    over which ``contact_fraction`` is measured.
     """
     from mujoco import mjx
 
+    if method not in SETTLE_METHODS:
+        raise ValueError(f"settle method must be one of {SETTLE_METHODS}, got {method!r}")
     pose = jnp.asarray(pose, dtype=jnp.float32)
     if pose.shape != (6,):
         raise ValueError(
@@ -208,14 +227,17 @@ def settle(
         centre_z = rot[2, 2] * (PROBE_RADIUS - q)
         return centre_z - jnp.abs(rot[2] @ ends) - PROBE_RADIUS
 
-    q0 = -lowest(0.0) / rot[2, 2]  # slide that puts the face on the surface (axis z = -rot[2,2])
+    q_surface = lowest(0.0) / rot[2, 2]  # slide that puts the face on the surface (axis z = -rot[2,2])
     data = mjx.make_data(model)
-    data = data.replace(qpos=data.qpos.at[0].set(-q0), ctrl=data.ctrl.at[0].set(f_z))
-    data = jax.lax.fori_loop(0, steps, lambda _, d: mjx.step(model, d), data)
-    q = data.qpos[0]
+    data = data.replace(qpos=data.qpos.at[0].set(q_surface), ctrl=data.ctrl.at[0].set(f_z))
+    if method == "dynamic":
+        data = jax.lax.fori_loop(0, steps, lambda _, d: mjx.step(model, d), data)
+        q, force, speed = data.qpos[0], -data.qfrc_constraint[0], jnp.abs(data.qvel[0])
+    else:
+        q, force = _equilibrium(model, data, q_surface, f_z, iterations)
+        speed = jnp.zeros_like(q)
     # The slide axis is -R e_z and positive q moves along it; the carriage sits on the surface.
     apex = jnp.stack([x, y, 0.0 * x]) + rot @ jnp.array([0.0, 0.0, PROBE_RADIUS]) - rot[:, 2] * q
-    force = -data.qfrc_constraint[0]
     theta = jnp.linspace(-fan_half_angle, fan_half_angle, 32)
     return ContactState(
         apex=apex,
@@ -225,5 +247,34 @@ def settle(
         force=force,
         normal_force=force / rot[2, 2],
         contact_fraction=jnp.mean(coupling(apex, rot, theta)),
-        speed=jnp.abs(data.qvel[0]),
+        speed=speed,
     )
+
+
+def _equilibrium(model, data, q_surface, f_z, iterations):
+    """Root of the net slide force at rest, ``g(q) = f_z + qfrc_constraint(q)`` with
+    ``qvel = 0``, by the Illinois method on [q_surface, q_surface + EQUILIBRIUM_BRACKET].
+
+    ``g(q_surface)`` is taken as ``f_z`` (no contact yet: a bound, which only weights the first
+    secant) and ``g`` at the deep end is negative for any force in region A (the gel pushes back
+    far more than 20 N at 20 mm). Returns (q, contact force ``-qfrc_constraint`` at q).
+    """
+    from mujoco import mjx
+
+    def net(q):
+        d = mjx.forward(model, data.replace(qpos=data.qpos.at[0].set(q)))
+        return f_z + d.qfrc_constraint[0]
+
+    def illinois(_, c):
+        a, g_a, b, g_b = c
+        den = g_b - g_a
+        q = jnp.where(den != 0, b - g_b * (b - a) / jnp.where(den != 0, den, 1.0), b)
+        g_q = net(q)
+        crossed = g_q * g_b < 0  # the root lies between b and q: b becomes the kept end
+        a, g_a = jnp.where(crossed, b, a), jnp.where(crossed, g_b, 0.5 * g_a)
+        return a, g_a, q, g_q
+
+    deep = q_surface + EQUILIBRIUM_BRACKET
+    start = (q_surface, f_z, deep, net(deep))
+    _, _, q, g_q = jax.lax.fori_loop(0, iterations, illinois, start)
+    return q, f_z - g_q

@@ -24,6 +24,7 @@ OpenCV is imported inside the I/O functions only (the GPU image has no OpenCV).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 from collections.abc import Sequence
@@ -132,12 +133,7 @@ def sample_balanced(
     for c, qc in enumerate(_quotas(n)):
         share = _quotas(int(qc), n_ph)
         quota[:, c] = np.roll(share, c)
-    screen = ScanConfig(
-        image_size=(screen_size, screen_size),
-        physics_steps=config.physics_steps,
-        timestep=config.timestep,
-        imaging=config.imaging,
-    )
+    screen = dataclasses.replace(config, image_size=(screen_size, screen_size))
     best: list[np.ndarray | None] = [None] * n_ph
     records: list[Record] = []
     counts = np.zeros((n_ph, 5), dtype=int)

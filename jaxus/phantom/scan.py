@@ -9,7 +9,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxus.phantom.contact import ContactState, settle
+from jaxus.phantom.contact import (
+    EQUILIBRIUM_ITERATIONS,
+    SETTLE_METHODS,
+    ContactState,
+    settle,
+)
 from jaxus.phantom.phantoms import Phantom
 from jaxus.phantom.ultrasound import ImagingConfig, render
 
@@ -22,17 +27,30 @@ class ScanConfig:
 
     Attributes:
       image_size: (H, W) pixels.
-      physics_steps: MJX steps of the force loop before the image is taken.
-      timestep: MJX time step (s); ``physics_steps * timestep`` is the settling time.
+      settle: how the probe comes to rest (:func:`jaxus.phantom.contact.settle`):
+        ``"equilibrium"`` (root of the slide force, ``settle_iterations`` + 1 MJX calls) or
+        ``"dynamic"`` (``physics_steps`` MJX time steps of ``timestep``).
+      settle_iterations: root-search iterations of the equilibrium settle.
+      physics_steps: MJX steps of the dynamic settle.
+      timestep: MJX time step (s) of the dynamic settle; ``physics_steps * timestep`` is the
+        settling time.
       imaging: the remaining :class:`ImagingConfig` fields (its ``image_size`` is overridden).
     """
 
     image_size: tuple[int, int] = (224, 224)
+    settle: str = "equilibrium"
+    settle_iterations: int = EQUILIBRIUM_ITERATIONS
     physics_steps: int = 100
     timestep: float = 0.004
     imaging: ImagingConfig = ImagingConfig()
 
     def __post_init__(self):
+        if self.settle not in SETTLE_METHODS:
+            raise ValueError(f"settle must be one of {SETTLE_METHODS}, got {self.settle!r}")
+        if not (isinstance(self.settle_iterations, int) and self.settle_iterations >= 1):
+            raise ValueError(
+                f"settle_iterations must be a positive int, got {self.settle_iterations!r}"
+            )
         if not (isinstance(self.physics_steps, int) and self.physics_steps >= 1):
             raise ValueError(f"physics_steps must be a positive int, got {self.physics_steps!r}")
         if not 0 < self.timestep <= 0.01:
@@ -89,6 +107,8 @@ def scan(phantom: Phantom, pose: jax.Array, config: ScanConfig = ScanConfig()) -
     state = settle(
         phantom,
         pose,
+        method=config.settle,
+        iterations=config.settle_iterations,
         steps=config.physics_steps,
         timestep=config.timestep,
         fan_half_angle=im.fan_half_angle,

@@ -18,7 +18,9 @@ class StudyConfig:
       preset: name of the preset this config came from (recorded, not used).
       seed: the root seed; every stage derives its key from it.
       image_size: simulated image side (paper 224); also the IQE input side.
-      physics_steps, timestep: MJX settling (``ScanConfig``).
+      settle, settle_iterations: how the probe comes to rest (``ScanConfig``): the equilibrium
+        root search (default) or, with ``settle="dynamic"``, ``physics_steps`` MJX time steps of
+        ``timestep``.
       n_images, val_fraction, dataset_phantoms: the IQE dataset (paper: 2290 images, 229 val).
       write_png: also write the PNG dataset (needs OpenCV; skipped with a note when missing).
       classifier: overrides of the q_c classifier's ``ClassifierConfig`` (paper: RN50 + SSoP).
@@ -38,6 +40,8 @@ class StudyConfig:
     preset: str = "paper"
     seed: int = 0
     image_size: int = 224
+    settle: str = "equilibrium"
+    settle_iterations: int = 12
     physics_steps: int = 100
     timestep: float = 0.004
     n_images: int = 2290
@@ -87,6 +91,11 @@ class StudyConfig:
         if not (math.isfinite(self.timestep) and self.timestep > 0) or self.physics_steps < 1:
             raise ValueError(f"need timestep > 0 (got {self.timestep}) and physics_steps >= 1 "
                              f"(got {self.physics_steps})")
+        from jaxus.phantom.contact import SETTLE_METHODS
+
+        if self.settle not in SETTLE_METHODS or self.settle_iterations < 1:
+            raise ValueError(f"settle must be one of {SETTLE_METHODS} (got {self.settle!r}) and "
+                             f"settle_iterations >= 1 (got {self.settle_iterations})")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
 

@@ -31,16 +31,16 @@ __all__ = ["STAGES", "STAGE_FIELDS", "stage_dirs", "run_study", "scan_config", "
 STAGES = ("dataset", "iqe", "dkdata", "dk", "bo", "report")
 # the StudyConfig fields each stage depends on (besides its upstream stages)
 STAGE_FIELDS = {
-    "dataset": ("seed", "image_size", "physics_steps", "timestep", "n_images", "val_fraction",
-                "dataset_phantoms", "write_png"),
+    "dataset": ("seed", "image_size", "settle", "settle_iterations", "physics_steps", "timestep",
+                "n_images", "val_fraction", "dataset_phantoms", "write_png"),
     "iqe": ("seed", "classifier", "unet", "channels", "iqe_epochs", "iqe_batch", "classifier_train",
             "unet_train"),
-    "dkdata": ("seed", "dk_phantoms", "dk_per_phantom", "qc_expectation", "physics_steps",
-               "timestep", "image_size"),
+    "dkdata": ("seed", "dk_phantoms", "dk_per_phantom", "qc_expectation", "settle",
+               "settle_iterations", "physics_steps", "timestep", "image_size"),
     "dk": ("seed", "dk_hidden", "dk_max_epochs", "dk_patience", "feedbacks"),
     "bo": ("seed", "phantoms", "feedbacks", "kernels", "runs", "n_steps", "n_init", "n_candidates",
-           "n_starts", "ascent_steps", "qc_expectation", "physics_steps", "timestep", "image_size",
-           "gt_chunk"),
+           "n_starts", "ascent_steps", "qc_expectation", "settle", "settle_iterations",
+           "physics_steps", "timestep", "image_size", "gt_chunk"),
     "report": ("preset",),
 }
 UPSTREAM = {"dataset": (), "iqe": ("dataset",), "dkdata": ("iqe",), "dk": ("dkdata",),
@@ -66,7 +66,8 @@ def stage_dirs(config: StudyConfig) -> dict[str, tuple[str, dict]]:
 def scan_config(config: StudyConfig):
     from jaxus.phantom import ScanConfig
 
-    return ScanConfig(image_size=(config.image_size, config.image_size),
+    return ScanConfig(image_size=(config.image_size, config.image_size), settle=config.settle,
+                      settle_iterations=config.settle_iterations,
                       physics_steps=config.physics_steps, timestep=config.timestep)
 
 
