@@ -1,4 +1,4 @@
-"""Benchmark the paper-size closed loop: pose → MJX settle (100 steps) → 224² image → ResNet50+SSoP
+"""Benchmark the paper-size closed loop: pose → MJX settle → 224² image → ResNet50+SSoP
 and U-Net (width 64) → GP/EI, 5 + 50 steps per run, vmapped over feedbacks × phantoms × runs, as
 `jaxus study --preset paper` runs it — with randomly initialised estimators and φ_D (the time does
 not depend on the weights). Prints compile and run time separately.
@@ -28,6 +28,8 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--dtype", default="bfloat16", choices=["float32", "bfloat16"],
                     help="IQE compute dtype (the paper preset's: bfloat16)")
+    ap.add_argument("--settle", default="equilibrium", choices=["equilibrium", "dynamic"],
+                    help="MJX settle: the root search (default) or 100 time steps of 4 ms")
     ap.add_argument("--repeats", type=int, default=2, help="timed runs after the compile")
     ap.add_argument("--out")
     args = ap.parse_args(argv)
@@ -40,19 +42,20 @@ def main(argv=None):
     phantoms = stack_phantoms([PHANTOMS[p] for p in ("P0", "P1", "P2")])
     F, P, R = 2, 3, args.runs
     keys = jax.random.split(jax.random.PRNGKey(0), F * P * R).reshape(F, P, R, -1)
-    fbs = jnp.arange(F, dtype=jnp.int32)
-    study = make_closed_loop(ScanConfig(), bo.BOConfig(n_steps=args.steps), args.kernel, mc, ms)
+    sc = ScanConfig(settle=args.settle)
+    study = make_closed_loop(sc, bo.BOConfig(n_steps=args.steps), args.kernel, mc, ms)
     t0 = time.perf_counter()
-    compiled = jax.jit(study).lower(keys, phantoms, fbs, variables, dk_params).compile()
+    compiled = jax.jit(study).lower(keys, phantoms, variables, dk_params).compile()
     t1 = time.perf_counter()
     print(f"compile {t1 - t0:.1f} s", flush=True)
     times = []
     for _ in range(args.repeats):
         t2 = time.perf_counter()
-        tr = jax.block_until_ready(compiled(keys, phantoms, fbs, variables, dk_params))
+        tr = jax.block_until_ready(compiled(keys, phantoms, variables, dk_params))
         times.append(time.perf_counter() - t2)
     res = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "kernel": args.kernel,
-           "runs": F * P * R, "steps": args.steps, "dtype": args.dtype, "compile_s": t1 - t0, "run_s": times,
+           "runs": F * P * R, "steps": args.steps, "dtype": args.dtype, "settle": args.settle,
+           "compile_s": t1 - t0, "run_s": times,
            "finite": bool(jnp.all(jnp.isfinite(tr.qualities)))}
     print(json.dumps(res), flush=True)
     if args.out:

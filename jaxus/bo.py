@@ -31,7 +31,8 @@ import numpy as np
 
 from jaxus import deep_kernel, ei, gp, space
 
-__all__ = ["BOConfig", "BOState", "Trace", "init", "propose", "update", "step", "run", "features"]
+__all__ = ["BOConfig", "BOState", "Trace", "init", "propose", "acquire", "update", "step", "run",
+           "finish", "features"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -205,6 +206,15 @@ def _acquire(state: BOState, config: BOConfig) -> tuple[jax.Array, gp.GPParams, 
     return u, params, key
 
 
+def acquire(state: BOState, config: BOConfig) -> tuple[jax.Array, BOState]:
+    """The EI pose (SI units, (d,)) and the state with the new fit and key, whatever ``count``
+    is: :func:`propose` without the initial-design branch (what a vmapped loop past its design
+    calls, where ``lax.cond`` would run both branches)."""
+    u, params, key = _acquire(state, config)
+    pose = space.from_unit(u, config.box).astype(_dtype(config))
+    return pose, state._replace(params=params, key=key)
+
+
 def propose(state: BOState, config: BOConfig) -> tuple[jax.Array, BOState]:
     """The next pose to evaluate, in SI units (d,), and the state with the new fit and key.
 
@@ -283,18 +293,23 @@ def run(key: jax.Array, objective: Callable[[jax.Array], jax.Array], config: BOC
     )
 
     def scan_step(s, _):
-        u, params, key = _acquire(s, config)
-        pose = space.from_unit(u, config.box).astype(dtype)
+        pose, s = acquire(s, config)
         q = jnp.asarray(objective(pose), dtype)
-        s = update(s._replace(params=params, key=key), pose, q, config)
-        return s, (pose, q, params)
+        return update(s, pose, q, config), (pose, q, s.params)
 
     state, (poses, qs, params) = jax.lax.scan(scan_step, state, None, length=config.n_steps)
-    poses = jnp.concatenate([design_poses, poses])
-    qualities = jnp.concatenate([q0, qs])
+    return finish(state, design_poses, q0, poses, qs, params, config)
+
+
+def finish(state: BOState, design_poses: jax.Array, design_q: jax.Array, poses: jax.Array,
+           qualities: jax.Array, params: gp.GPParams, config: BOConfig) -> Trace:
+    """The :class:`Trace` of a run from its final state, the design's ``(n_init, d)`` poses and
+    ``(n_init,)`` qualities, and the BO steps' ``(n_steps, d)`` poses, ``(n_steps,)`` qualities
+    and fitted ``params`` (leaves ``(n_steps,)``)."""
+    qualities = jnp.concatenate([design_q, qualities])
     finite = jnp.where(jnp.isfinite(qualities), qualities, -jnp.inf)
     return Trace(
-        poses=poses,
+        poses=jnp.concatenate([design_poses, poses]),
         qualities=qualities,
         best_so_far=jax.lax.cummax(finite),
         params=params,

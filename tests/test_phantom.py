@@ -119,7 +119,7 @@ def test_equilibrium_settle_is_where_mujoco_comes_to_rest():
                                            jnp.asarray(poses))
     m = mujoco.MjModel.from_xml_string(contact.SCENE_XML)
     d = mujoco.MjData(m)
-    for i, (name, (x, y, f_z, roll, pitch, yaw)) in enumerate(zip(names, poses)):
+    for i, (name, (x, y, f_z, roll, pitch, yaw)) in enumerate(zip(names, poses, strict=True)):
         m.body_pos[1] = [x, y, 0.0]
         m.body_quat[1] = np.asarray(contact.quaternion(roll, pitch, yaw))
         m.geom_solref[:] = [float(PHANTOMS[name].contact_timeconst), 1.0]

@@ -18,13 +18,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxus import bo
+from jaxus import bo, deep_kernel
 from jaxus.iqe_flax import estimator
 from jaxus.iqe_flax.transforms import InputConfig
 from jaxus.phantom import PHANTOMS, ScanConfig, stack_phantoms
 from jaxus.study import config as study_config
 from jaxus.study import pipeline, report
-from jaxus.study.loop import make_closed_loop
+from jaxus.study.loop import make_closed_loop, make_objective
 
 S = 16
 INP = InputConfig(size=S, channels=1, mean=(0.449,), std=(0.226,))
@@ -64,11 +64,11 @@ def loop():
     study = make_closed_loop(SC, BOC, "rbf", mc, ms, expectation=True, scan_fn=fake_scan)
     phantoms = stack_phantoms([PHANTOMS[n] for n in NAMES])
     keys = jax.random.split(jax.random.PRNGKey(3), 2 * 3 * 2).reshape(2, 3, 2, -1)
-    fbs = jnp.array([0, 1], jnp.int32)
-    fn = _compile(study, keys, phantoms, fbs, variables, None)
-    tr = fn(keys, phantoms, fbs, variables, None)
-    return dict(study=study, fn=fn, phantoms=phantoms, keys=keys, fbs=fbs, variables=variables,
-                trace=tr)
+    fn = _compile(study, keys, phantoms, variables, None)
+    tr = fn(keys, phantoms, variables, None)
+    objective = make_objective(SC, mc, ms, expectation=True, scan_fn=fake_scan)
+    return dict(study=study, fn=fn, phantoms=phantoms, keys=keys, variables=variables,
+                trace=tr, objective=objective, models=(mc, ms))
 
 
 def test_trace_shapes_and_force_gate(loop):
@@ -81,21 +81,53 @@ def test_trace_shapes_and_force_gate(loop):
     assert np.all(q[f < fmin] == 0)  # q = 0 below the phantom's contact minimum
 
 
-def test_vmapped_cell_equals_cell_alone(loop):
-    f, p, r = 1, 2, 1
-    one = jax.tree.map(lambda a: a[p:p + 1], loop["phantoms"])
-    args = (loop["keys"][f:f + 1, p:p + 1, r:r + 1], one, loop["fbs"][f:f + 1], loop["variables"],
-            None)
-    alone = _compile(loop["study"], *args)(*args)
+def _run_alone(loop, cfg, f, p, r):
+    """The cell's run as one plain ``bo.run`` on the per-pose objective (no batching)."""
+    fb = ("qc", "qs")[f]
+    phantom = PHANTOMS[NAMES[p]]
+
+    def one(key):
+        return bo.run(key, lambda pose: loop["objective"](phantom, fb, loop["variables"], pose),
+                      cfg)
+
+    key = loop["keys"][f, p, r]
+    return _compile(one, key)(key)
+
+
+def _assert_same_head(alone, batched):
     head = BOC.n_init + 1  # BO amplifies batched-vs-unbatched float32 rounding: compare the head
-    np.testing.assert_allclose(np.asarray(alone.poses[0, 0, 0, :head]),
-                               np.asarray(loop["trace"].poses[f, p, r, :head]), rtol=1e-3, atol=1e-5)
-    np.testing.assert_allclose(np.asarray(alone.qualities[0, 0, 0, :head]),
-                               np.asarray(loop["trace"].qualities[f, p, r, :head]), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(alone.poses[:head]), np.asarray(batched.poses[:head]),
+                               rtol=1e-3, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(alone.qualities[:head]),
+                               np.asarray(batched.qualities[:head]), atol=1e-4)
+
+
+def test_batched_cell_equals_a_plain_bo_run(loop):
+    # the study's hand-batched loop (one scan of all runs, row f scored by feedback f's network)
+    # against bo.run of that one cell
+    for f, p, r in ((1, 2, 1), (0, 0, 0)):
+        batched = jax.tree.map(lambda a, f=f, p=p, r=r: a[f, p, r], loop["trace"])
+        _assert_same_head(_run_alone(loop, BOC, f, p, r), batched)
+
+
+def test_deep_kernel_rows_use_their_own_feature_map(loop):
+    # two different φ_D (one per feedback): each row's runs must equal bo.run with its own
+    mc, ms = loop["models"]
+    dks = [deep_kernel.init(jax.random.PRNGKey(s), hidden=(8, 8)) for s in (0, 1)]
+    study = make_closed_loop(SC, BOC, "deep", mc, ms, expectation=True, scan_fn=fake_scan)
+    phantoms = jax.tree.map(lambda a: a[:1], loop["phantoms"])
+    keys = loop["keys"][:, :1, :1]
+    dk_params = jax.tree.map(lambda *a: jnp.stack(a), *dks)
+    tr = _compile(study, keys, phantoms, loop["variables"], dk_params)(
+        keys, phantoms, loop["variables"], dk_params)
+    for f in (0, 1):
+        cfg = dataclasses.replace(BOC, kernel="deep", deep_kernel_params=dks[f])
+        _assert_same_head(_run_alone(loop, cfg, f, 0, 0),
+                          jax.tree.map(lambda a, f=f: a[f, 0, 0], tr))
 
 
 def test_same_seed_same_results(loop):
-    again = loop["fn"](loop["keys"], loop["phantoms"], loop["fbs"], loop["variables"], None)
+    again = loop["fn"](loop["keys"], loop["phantoms"], loop["variables"], None)
     np.testing.assert_array_equal(np.asarray(again.poses), np.asarray(loop["trace"].poses))
     np.testing.assert_array_equal(np.asarray(again.qualities), np.asarray(loop["trace"].qualities))
 

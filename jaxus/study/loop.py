@@ -1,17 +1,18 @@
 """The closed loop as one program: pose → MJX settle → image → IQE → GP/EI, over 50 steps.
 
-``make_closed_loop(...)`` returns a pure function
+``make_closed_loop(..., feedbacks=("qc", "qs"))`` returns a pure function
 
-    study(keys (F, P, R, 2), phantoms (P,), feedbacks (F,), variables, dk_params (F, ...))
-        -> bo.Trace
+    study(keys (F, P, R, 2), phantoms (P,), variables, dk_params (F, ...)) -> bo.Trace
                                                          with leaves (F, P, R, ...)
 
-that ``jax.jit`` compiles once per kernel: every run of every feedback (F) and phantom (P) is one
-``vmap``. Feedback is a traced index per row (0 = q_c, 1 = q_s): the objective evaluates both estimators
-and selects, so the two feedbacks share one compiled program; the Deep Kernel's φ_D parameters
-(one set per feedback, trained on that feedback's scores) are traced arguments too. The RBF kernel
-(6-D poses) and the Deep Kernel (1-D φ_D) have different GP feature maps, so each kernel is its
-own program: two compiles for the whole study (plus one for the ground-truth re-scan).
+that ``jax.jit`` compiles once per kernel. It is ``bo.run`` written for a whole batch of runs:
+every BO step proposes one pose per run of every feedback (F) and phantom (P) (the GP refit and EI
+``vmap``ped over runs), scans all F × P × R poses in one vmapped simulator call, and scores row f
+with feedback f's estimator only — each image goes through one network, not both — before the
+vmapped update. The Deep Kernel's φ_D parameters (one set per feedback, trained on that feedback's
+scores) are traced arguments. The RBF kernel (6-D poses) and the Deep Kernel (1-D φ_D) have
+different GP feature maps, so each kernel is its own program: two compiles for the whole study
+(plus one for the ground-truth re-scan).
 
 The estimator inside the loop is the trained network (never the ground truth); q is forced to 0
 below the phantom's contact minimum (``qc_with_force``). The ground truth of every evaluated pose
@@ -26,57 +27,108 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxus import bo
+from jaxus import bo, space
 from jaxus.iqe_flax.score import qc_apply, qc_with_force, qs_apply
 from jaxus.phantom import ScanConfig, scan
 
-__all__ = ["FEEDBACK_INDEX", "make_objective", "make_closed_loop", "make_ground_truth"]
+__all__ = ["FEEDBACKS", "make_objective", "make_closed_loop", "make_ground_truth"]
 
-FEEDBACK_INDEX = {"qc": 0, "qs": 1}
+FEEDBACKS = ("qc", "qs")
+
+
+def _score(feedback: str, qc_model, qs_model, variables, expectation: bool):
+    """``image (H, W) -> q`` of one feedback with its estimator's ``variables[feedback]``."""
+    if feedback == "qc":
+        return lambda image: qc_apply(qc_model, variables["qc"], image, expectation)
+    if feedback == "qs":
+        return lambda image: qs_apply(qs_model, variables["qs"], image)
+    raise ValueError(f"feedback must be one of {FEEDBACKS}, got {feedback!r}")
 
 
 def make_objective(scan_config: ScanConfig, qc_model, qs_model, expectation: bool = False,
                    scan_fn=scan):
-    """``objective(phantom, feedback, variables, pose) -> q``: the in-loop quality of one pose.
+    """``objective(phantom, feedback, variables, pose) -> q``: the in-loop quality of one pose
+    (what a host loop or one BO run calls; :func:`make_closed_loop` batches the same steps).
 
     ``variables = {"qc": ..., "qs": ...}`` (the estimators' Flax variables, traced); ``feedback``
-    is 0 (q_c) or 1 (q_s). ``scan_fn(phantom, pose, scan_config)`` returns an object with
-    ``image`` (H, W) and ``force`` (default: the MJX simulator :func:`jaxus.phantom.scan`; tests
-    pass a cheap stand-in).
+    is "qc" or "qs". ``scan_fn(phantom, pose, scan_config)`` returns an object with ``image``
+    (H, W) and ``force`` (default: the MJX simulator :func:`jaxus.phantom.scan`; tests pass a
+    cheap stand-in).
     """
 
     def objective(phantom, feedback, variables, pose):
         s = scan_fn(phantom, pose, scan_config)
-        qc = qc_apply(qc_model, variables["qc"], s.image, expectation)
-        qs = qs_apply(qs_model, variables["qs"], s.image)
-        q = jnp.where(feedback == 0, qc, qs)
+        q = _score(feedback, qc_model, qs_model, variables, expectation)(s.image)
         return qc_with_force(q, s.force, phantom.min_force)
 
     return objective
 
 
+def _over_cells(fn):
+    """``fn(dk, *args)`` vmapped over (F, P, R): ``dk`` has a leading F axis (one φ_D per
+    feedback, shared by its runs; or None); every leaf of ``args`` has leading (F, P, R) axes."""
+    per_run = jax.vmap(lambda dk, args: fn(dk, *args), in_axes=(None, 0))
+    cells = jax.vmap(jax.vmap(per_run, in_axes=(None, 0)), in_axes=(0, 0))
+    return lambda dk, *args: cells(dk, args)
+
+
 def make_closed_loop(scan_config: ScanConfig, bo_config: bo.BOConfig, kernel: str, qc_model,
-                     qs_model, expectation: bool = False, scan_fn=scan):
+                     qs_model, expectation: bool = False, scan_fn=scan,
+                     feedbacks: tuple[str, ...] = FEEDBACKS):
     """The study program for one kernel (see the module docstring for shapes); not yet jitted.
 
+    ``feedbacks``: the F rows, in order (static: row f is scored by its own estimator).
     ``scan_fn``: see :func:`make_objective`.
     """
-    objective = make_objective(scan_config, qc_model, qs_model, expectation, scan_fn)
+    if kernel not in ("rbf", "deep"):
+        raise ValueError(f"kernel must be 'rbf' or 'deep', got {kernel!r}")
+    for fb in feedbacks:
+        _score(fb, qc_model, qs_model, {}, expectation)  # refuses an unknown feedback now
+    plain = dataclasses.replace(bo_config, kernel="rbf", deep_kernel_params=None)
+    dtype = jnp.dtype(bo_config.dtype)
 
-    def one_run(key, phantom, feedback, variables, dk_params):
-        cfg = bo_config
+    def config(dk):
         if kernel == "deep":
-            cfg = dataclasses.replace(bo_config, kernel="deep", deep_kernel_params=dk_params)
-        else:
-            cfg = dataclasses.replace(bo_config, kernel="rbf", deep_kernel_params=None)
-        return bo.run(key, lambda p: objective(phantom, feedback, variables, p), cfg)
+            return dataclasses.replace(bo_config, kernel="deep", deep_kernel_params=dk)
+        return plain
 
-    over_runs = jax.vmap(one_run, in_axes=(0, None, None, None, None))
-    over_phantoms = jax.vmap(over_runs, in_axes=(0, 0, None, None, None))
-    over_feedbacks = jax.vmap(over_phantoms, in_axes=(0, None, 0, None, 0))
+    def study(keys, phantoms, variables, dk_params):
+        over = _over_cells
+        if kernel == "rbf":
+            dk_params = None
+        scan_all = jax.vmap(  # (F, P, R) poses of (P,) phantoms
+            jax.vmap(jax.vmap(scan_fn, in_axes=(None, 0, None)), in_axes=(0, 0, None)),
+            in_axes=(None, 0, None))
+        scores = [jax.vmap(jax.vmap(_score(fb, qc_model, qs_model, variables, expectation)))
+                  for fb in feedbacks]
 
-    def study(keys, phantoms, feedbacks, variables, dk_params):
-        return over_feedbacks(keys, phantoms, feedbacks, variables, dk_params)
+        def evaluate(poses):  # (F, P, R, d) -> (F, P, R)
+            s = scan_all(phantoms, poses, scan_config)
+            q = jnp.stack([score(s.image[f]) for f, score in enumerate(scores)])
+            return qc_with_force(q, s.force, phantoms.min_force[None, :, None]).astype(dtype)
+
+        states = over(lambda dk, k: bo.init(k, plain))(dk_params, keys)
+        design = space.from_unit(states.design, plain.box).astype(dtype)  # (F, P, R, n_init, d)
+        # one design point at a time for all runs (a vmapped design would put n_init × runs
+        # images through the IQEs at once; see bo.run)
+        q0 = jax.lax.map(evaluate, jnp.moveaxis(design, 3, 0))  # (n_init, F, P, R)
+        update = over(lambda dk, s, p, q: bo.update(s, p, q, plain))
+        states = jax.lax.fori_loop(
+            0, plain.n_init, lambda i, s: update(dk_params, s, design[:, :, :, i], q0[i]), states)
+
+        def step(states, _):
+            poses, states = over(lambda dk, s: bo.acquire(s, config(dk)))(dk_params, states)
+            q = evaluate(poses)
+            return update(dk_params, states, poses, q), (poses, q, states.params)
+
+        states, (poses, qs, params) = jax.lax.scan(step, states, None, length=plain.n_steps)
+
+        def steps_last(a):  # (T, F, P, R, ...) -> (F, P, R, T, ...)
+            return jnp.moveaxis(a, 0, 3)
+
+        return over(lambda dk, s, d, q0, p, q, th: bo.finish(s, d, q0, p, q, th, plain))(
+            dk_params, states, design, steps_last(q0), steps_last(poses), steps_last(qs),
+            jax.tree.map(steps_last, params))
 
     return study
 

@@ -269,8 +269,6 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None:
     mc, ms, variables = _load_iqes(inputs["iqe"])
     dks = [deep_kernel.load(inputs["dk"] / f"dk_{fb}.msgpack") for fb in config.feedbacks]
     dk_params = jax.tree.map(lambda *a: jnp.stack(a), *dks)
-    # the loop selects the estimator by index 0 = qc, 1 = qs; keep the configured feedback order
-    fbs = jnp.asarray([("qc", "qs").index(fb) for fb in config.feedbacks], jnp.int32)
     phantoms = stack_phantoms([PHANTOMS[p] for p in config.phantoms])
     F, P, R = len(config.feedbacks), len(config.phantoms), config.runs
     # common random numbers: the same run keys (so the same initial design) for every kernel
@@ -278,12 +276,13 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None:
     sc, bc = scan_config(config), bo_config(config)
     traces, timing = {}, {}
     for kernel in tqdm(config.kernels, desc="bo", unit="kernel"):
-        base = make_closed_loop(sc, bc, kernel, mc, ms, config.qc_expectation)
+        base = make_closed_loop(sc, bc, kernel, mc, ms, config.qc_expectation,
+                                feedbacks=config.feedbacks)
 
         t0 = time.perf_counter()
-        compiled = jax.jit(base).lower(keys, phantoms, fbs, variables, dk_params).compile()
+        compiled = jax.jit(base).lower(keys, phantoms, variables, dk_params).compile()
         t1 = time.perf_counter()
-        tr = jax.block_until_ready(compiled(keys, phantoms, fbs, variables, dk_params))
+        tr = jax.block_until_ready(compiled(keys, phantoms, variables, dk_params))
         t2 = time.perf_counter()
         timing[kernel] = {"compile_s": t1 - t0, "run_s": t2 - t1, "runs": F * P * R}
         log(f"bo {kernel}: compile {t1 - t0:.1f} s, {F * P * R} runs × {config.n_steps} steps "
