@@ -4,6 +4,10 @@ and U-Net (width 64) → GP/EI, 5 + 50 steps per run, vmapped over feedbacks × 
 not depend on the weights). Prints compile and run time separately.
 
     python experiments/bench_closed_loop.py --runs 10 --kernel deep     # 2 × 3 × 10 = 60 runs
+
+``--preset quick`` times the quick preset's loop instead (32-px images, tiny estimators, its EI
+maximiser), e.g. on a CPU: ``--preset quick --runs 5 --settle dynamic`` against the default
+settle.
 """
 
 from __future__ import annotations
@@ -15,35 +19,43 @@ import time
 import jax
 import jax.numpy as jnp
 
-from jaxus import bo, deep_kernel
+from jaxus import deep_kernel
 from jaxus.iqe_flax import estimator
-from jaxus.phantom import PHANTOMS, ScanConfig, stack_phantoms
+from jaxus.phantom import PHANTOMS, stack_phantoms
+from jaxus.study import config as study_config
+from jaxus.study import pipeline
 from jaxus.study.loop import make_closed_loop
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", choices=["paper", "quick"], default="paper")
     ap.add_argument("--runs", type=int, default=10, help="runs per (feedback, phantom) cell")
     ap.add_argument("--kernel", choices=["rbf", "deep"], default="deep")
     ap.add_argument("--steps", type=int, default=50)
-    ap.add_argument("--dtype", default="bfloat16", choices=["float32", "bfloat16"],
-                    help="IQE compute dtype (the paper preset's: bfloat16)")
+    ap.add_argument("--dtype", default=None, choices=["float32", "bfloat16"],
+                    help="IQE compute dtype (default: the preset's; paper: bfloat16)")
     ap.add_argument("--settle", default="equilibrium", choices=["equilibrium", "dynamic"],
-                    help="MJX settle: the root search (default) or 100 time steps of 4 ms")
+                    help="MJX settle: the root search (default) or the preset's time steps")
     ap.add_argument("--repeats", type=int, default=2, help="timed runs after the compile")
     ap.add_argument("--out")
     args = ap.parse_args(argv)
-    mc = estimator.build_model("classifier-ssop",
-                               estimator.default_config("classifier-ssop", dtype=args.dtype))
-    ms = estimator.build_model("unet", estimator.default_config("unet", dtype=args.dtype))
+    cfg = study_config.preset(args.preset, n_steps=args.steps, settle=args.settle)
+    models = {}
+    for name, kind in (("qc", "classifier-ssop"), ("qs", "unet")):
+        over = pipeline._iqe_overrides(cfg, kind)
+        if args.dtype:
+            over["dtype"] = args.dtype
+        models[name] = estimator.build_model(kind, estimator.default_config(kind, **over))
+    mc, ms = models["qc"], models["qs"]
     variables = {"qc": estimator.init_variables(mc, 0), "qs": estimator.init_variables(ms, 1)}
-    dk = deep_kernel.init(jax.random.PRNGKey(2))
+    dk = deep_kernel.init(jax.random.PRNGKey(2), hidden=cfg.dk_hidden)
     dk_params = jax.tree.map(lambda a: jnp.stack([a, a]), dk)
     phantoms = stack_phantoms([PHANTOMS[p] for p in ("P0", "P1", "P2")])
     F, P, R = 2, 3, args.runs
     keys = jax.random.split(jax.random.PRNGKey(0), F * P * R).reshape(F, P, R, -1)
-    sc = ScanConfig(settle=args.settle)
-    study = make_closed_loop(sc, bo.BOConfig(n_steps=args.steps), args.kernel, mc, ms)
+    study = make_closed_loop(pipeline.scan_config(cfg), pipeline.bo_config(cfg), args.kernel, mc,
+                             ms)
     t0 = time.perf_counter()
     compiled = jax.jit(study).lower(keys, phantoms, variables, dk_params).compile()
     t1 = time.perf_counter()
@@ -54,7 +66,8 @@ def main(argv=None):
         tr = jax.block_until_ready(compiled(keys, phantoms, variables, dk_params))
         times.append(time.perf_counter() - t2)
     res = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "kernel": args.kernel,
-           "runs": F * P * R, "steps": args.steps, "dtype": args.dtype, "settle": args.settle,
+           "preset": args.preset, "runs": F * P * R, "steps": args.steps,
+           "dtype": mc.config.dtype, "settle": args.settle,
            "compile_s": t1 - t0, "run_s": times,
            "finite": bool(jnp.all(jnp.isfinite(tr.qualities)))}
     print(json.dumps(res), flush=True)

@@ -158,9 +158,9 @@ def _add_study(sub) -> None:
     p.add_argument("--seed", type=int, default=None, help="root seed (default 0)")
     p.add_argument("--steps", type=int, default=None, help="BO steps per run (paper: 50)")
     p.add_argument("--no-png", action="store_true", help="do not write the PNG dataset")
-    p.add_argument("--fast-compile", choices=["auto", "on", "off"], default="auto",
-                   help="XLA backend optimisation level 0 (compiles ~3x faster on CPU, runs a bit "
-                        "slower); auto = on for the quick preset")
+    p.add_argument("--fast-compile", choices=["on", "off"], default="off",
+                   help="XLA backend optimisation level 0: compiles faster on CPU but runs ~2-3x "
+                        "slower (the quick study takes longer in all: 3.6 vs 2.6 min of stages)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a StudyConfig field (JSON value), e.g. --set iqe_epochs=20 "
                         "--set 'unet={\"width\": 16}'; repeatable; changes the stage hashes")
@@ -171,7 +171,7 @@ def _run_study(args) -> int:
     import json
     import os
 
-    if args.fast_compile == "on" or (args.fast_compile == "auto" and args.preset == "quick"):
+    if args.fast_compile == "on":
         # read when the XLA backend starts (the first computation), so setting it here works even
         # though importing the IQE subcommands has already imported jax
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
