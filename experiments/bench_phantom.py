@@ -30,7 +30,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--n", type=int, default=64, help="poses per call")
     ap.add_argument("--size", type=int, default=224, help="image side (px)")
-    ap.add_argument("--steps", type=int, default=ScanConfig().physics_steps, help="physics steps")
+    ap.add_argument("--settle", default="equilibrium", choices=["equilibrium", "dynamic"],
+                    help="MJX settle method (default: the equilibrium root search)")
+    ap.add_argument("--steps", type=int, default=ScanConfig().physics_steps,
+                    help="physics steps of the dynamic settle")
     ap.add_argument("--phantom", default="P0", choices=sorted(PHANTOMS))
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
@@ -38,7 +41,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", help="write results as JSON here")
     args = ap.parse_args(argv)
 
-    cfg = ScanConfig(image_size=(args.size, args.size), physics_steps=args.steps)
+    cfg = ScanConfig(image_size=(args.size, args.size), settle=args.settle,
+                     physics_steps=args.steps)
     ph = PHANTOMS[args.phantom]
     keys = jax.random.split(jax.random.key(args.seed), args.repeats + 1)
     poses = [space.latin_hypercube(k, args.n) for k in keys]
@@ -59,6 +63,8 @@ def main(argv=None) -> int:
     res = {
         "n": args.n,
         "image_size": args.size,
+        "settle": cfg.settle,
+        "settle_iterations": cfg.settle_iterations,
         "physics_steps": args.steps,
         "timestep": cfg.timestep,
         "phantom": args.phantom,

@@ -159,8 +159,8 @@ def _add_study(sub) -> None:
     p.add_argument("--steps", type=int, default=None, help="BO steps per run (paper: 50)")
     p.add_argument("--no-png", action="store_true", help="do not write the PNG dataset")
     p.add_argument("--fast-compile", choices=["on", "off"], default="off",
-                   help="XLA backend optimisation level 0: compiles faster on CPU but runs ~2-3x "
-                        "slower (the quick study takes longer in all: 3.6 vs 2.6 min of stages)")
+                   help="XLA backend optimisation level 0: compiles faster on CPU but runs ~3x "
+                        "slower (the quick study takes longer in all: 3.6 vs 2.5 min of stages)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a StudyConfig field (JSON value), e.g. --set iqe_epochs=20 "
                         "--set 'unet={\"width\": 16}'; repeatable; changes the stage hashes")

@@ -78,7 +78,29 @@ def test_settled_force_matches_command_within_1pct():
     # cos(tilt) is the z-component of the probe axis computed here from the pose.
     cos_tilt = np.cos(poses[:, 3]) * np.cos(poses[:, 4])
     np.testing.assert_allclose(np.asarray(st.normal_force), poses[:, 2] / cos_tilt, rtol=0.01)
-    assert np.all(np.asarray(st.speed) < 1e-2)
+
+
+def test_dynamic_settle_comes_to_rest_at_the_commanded_force():
+    from jaxus.phantom import contact
+
+    poses = jnp.asarray(space.uniform(jax.random.key(4), 24))
+    phs = stack_phantoms([PHANTOMS[NAMES[i % 3]] for i in range(24)])
+    st = jax.jit(jax.vmap(lambda ph, p: contact.settle(ph, p, method="dynamic", steps=100,
+                                                       timestep=0.004)))(phs, poses)
+    np.testing.assert_allclose(np.asarray(st.force), np.asarray(poses[:, 2]), rtol=0.01)
+    assert np.all(np.asarray(st.speed) < 1e-2)  # residual slide speed (m/s)
+
+
+def test_softest_allowed_phantom_settles_and_softer_is_refused():
+    from jaxus.phantom import contact
+    from jaxus.phantom.phantoms import MAX_CONTACT_TIMECONST
+
+    soft = make_phantom(contact_timeconst=MAX_CONTACT_TIMECONST)
+    poses = jnp.array([[0.0, 0.0, 20.0, 0.0, 0.0, 0.0], [0.0, 0.0, 20.0, 0.2, 0.2, 0.5]])
+    st = jax.jit(jax.vmap(lambda p: contact.settle(soft, p)))(poses)
+    np.testing.assert_allclose(np.asarray(st.force), 20.0, rtol=0.01)
+    with pytest.raises(ValueError, match="contact_timeconst"):
+        make_phantom(contact_timeconst=2 * MAX_CONTACT_TIMECONST)
 
 
 @pytest.mark.parametrize("method", ["equilibrium", "dynamic"])
@@ -108,7 +130,7 @@ def test_capped_solver_settles_like_mujocos_defaults(monkeypatch, method):
 
 def test_equilibrium_settle_is_where_mujoco_comes_to_rest():
     # Independent oracle: MuJoCo's C simulator (default solver, 100 Newton iterations) run in time
-    # for 2 s from the same start, one pose at a time, against the MJX root search.
+    # for 2 s from 2 mm above, one pose at a time, against the MJX root search.
     import mujoco
 
     from jaxus.phantom import contact
@@ -130,7 +152,7 @@ def test_equilibrium_settle_is_where_mujoco_comes_to_rest():
             mujoco.mj_step(m, d)
         assert abs(d.qvel[0]) < 1e-5, d.qvel[0]
         assert abs(-d.qfrc_constraint[0] - f_z) < 1e-3 * f_z
-        assert abs(d.qpos[0] - float(eq.slide[i])) < 2e-5, (d.qpos[0], float(eq.slide[i]))
+        assert abs(d.qpos[0] - float(eq.slide[i])) < 1e-5, (d.qpos[0], float(eq.slide[i]))
         np.testing.assert_allclose(float(eq.force[i]), f_z, rtol=2e-3)
 
 

@@ -126,6 +126,13 @@ def test_deep_kernel_rows_use_their_own_feature_map(loop):
                           jax.tree.map(lambda a, f=f: a[f, 0, 0], tr))
 
 
+def test_feedback_rows_must_match_the_keys(loop):
+    mc, ms = loop["models"]
+    study = make_closed_loop(SC, BOC, "rbf", mc, ms, scan_fn=fake_scan, feedbacks=("qs",))
+    with pytest.raises(ValueError, match="leading axis of 1"):
+        study(loop["keys"], loop["phantoms"], loop["variables"], None)  # keys have 2 rows
+
+
 def test_same_seed_same_results(loop):
     again = loop["fn"](loop["keys"], loop["phantoms"], loop["variables"], None)
     np.testing.assert_array_equal(np.asarray(again.poses), np.asarray(loop["trace"].poses))
@@ -140,6 +147,9 @@ def test_stage_hashes_follow_dependencies():
     assert a["bo"][0] != b["bo"][0] and a["report"][0] != b["report"][0]
     c = pipeline.stage_dirs(study_config.preset("quick", iqe_epochs=3))
     assert c["dataset"][0] == a["dataset"][0] and c["iqe"][0] != a["iqe"][0]
+    for change in ({"settle": "dynamic"}, {"settle_iterations": 8}):  # the simulator changed
+        d = pipeline.stage_dirs(study_config.preset("quick", **change))
+        assert all(d[s][0] != a[s][0] for s in ("dataset", "dkdata", "bo")), change
     assert c["dk"][0] != a["dk"][0]  # downstream of the IQE
 
 
@@ -156,7 +166,7 @@ def test_overrides_parse_validate_and_rehash():
     cfg = study_config.preset("paper", **over)
     base = pipeline.stage_dirs(study_config.preset("paper"))
     new = pipeline.stage_dirs(cfg)
-    assert new["dataset"][0] != base["dataset"][0]  # timestep changed the simulation
+    assert new["dataset"][0] != base["dataset"][0]  # timestep is in the hash (dynamic settle)
     for bad, says in (("iqe_epochs=2.5", "int"), ("nope=1", "iqe_epochs"), ("unet=3", "JSON object"),
                       ("write_png=1", "bool"), ("runs", "KEY=VALUE"),
                       ('unet={"widht": 16}', "widht"), ('phantoms=["P9"]', "P9"),

@@ -193,7 +193,8 @@ def settle(
       root of the net slide force ``g(q) = f_z + qfrc_constraint(q)`` at zero velocity
       (``mjx.forward``; ``g`` decreases with depth), found by ``iterations`` Illinois
       (regula-falsi) steps on the bracket [surface, surface + 20 mm]: ``1 + iterations`` MJX
-      calls. With 12 iterations the force matches ``f_z`` to ~0.1 %, the capped solver's floor.
+      calls. With 12 iterations the slide is within ~2 µm of where MuJoCo's C simulator comes to
+      rest and the contact force within 0.14 % of ``f_z`` (docs/phantom.md).
     * ``"dynamic"``: ``steps`` MJX time steps of ``timestep`` (``lax.fori_loop``), the force loop
       run in time; the critically damped slide settles in ~0.3 s.
 
@@ -255,9 +256,13 @@ def _equilibrium(model, data, q_surface, f_z, iterations):
     """Root of the net slide force at rest, ``g(q) = f_z + qfrc_constraint(q)`` with
     ``qvel = 0``, by the Illinois method on [q_surface, q_surface + EQUILIBRIUM_BRACKET].
 
-    ``g(q_surface)`` is taken as ``f_z`` (no contact yet: a bound, which only weights the first
-    secant) and ``g`` at the deep end is negative for any force in region A (the gel pushes back
-    far more than 20 N at 20 mm). Returns (q, contact force ``-qfrc_constraint`` at q).
+    ``g(q_surface)`` is taken as ``f_z`` (no MJX call: the value with no contact). ``g`` is not
+    continuous there — just inside the surface the acceleration-level soft contact already
+    carries most of ``f_z`` — so the first few Illinois steps mostly shrink that end's weight;
+    12 iterations still converge (docs/phantom.md). ``g`` at the deep end must be negative: it is
+    for every force in region A on phantoms with ``contact_timeconst`` up to
+    ``phantoms.MAX_CONTACT_TIMECONST`` (``make_phantom`` refuses softer ones). Returns (q, contact
+    force ``-qfrc_constraint`` at q).
     """
     from mujoco import mjx
 

@@ -24,7 +24,12 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-__all__ = ["Phantom", "make_phantom", "stack_phantoms", "PHANTOMS", "INCH"]
+# softest surface (MuJoCo solref time constant, s) that the equilibrium settle's 20-mm bracket
+# holds at 20 N (contact.settle): at 0.1 s the deep end has 0.24 N to spare, at 0.3 s the rest
+# position lies outside it
+MAX_CONTACT_TIMECONST = 0.08
+
+__all__ = ["Phantom", "make_phantom", "stack_phantoms", "PHANTOMS", "INCH", "MAX_CONTACT_TIMECONST"]
 
 INCH = 0.0254  # m
 
@@ -72,6 +77,14 @@ def _positive(name: str, v: float) -> float:
     if not (np.isfinite(v) and v > 0):
         raise ValueError(f"{name} must be a positive finite number, got {v!r}")
     return v
+
+
+def _timeconst(value) -> float:
+    value = _positive("contact_timeconst", value)
+    if value > MAX_CONTACT_TIMECONST:
+        raise ValueError(f"contact_timeconst must be <= {MAX_CONTACT_TIMECONST} s (softer surfaces "
+                         f"do not hold 20 N within the settle's 20-mm bracket), got {value}")
+    return value
 
 
 def make_phantom(
@@ -128,7 +141,7 @@ def make_phantom(
         layer_attenuation=f32(layer_attenuation),
         gel_echo=f32(gel_echo),
         layer_echo=f32(layer_echo),
-        contact_timeconst=f32(_positive("contact_timeconst", contact_timeconst)),
+        contact_timeconst=f32(_timeconst(contact_timeconst)),
         min_force=f32(_positive("min_force", min_force)),
         speckle_seed=jnp.asarray(int(speckle_seed), dtype=jnp.uint32),
     )

@@ -93,6 +93,11 @@ def make_closed_loop(scan_config: ScanConfig, bo_config: bo.BOConfig, kernel: st
         return plain
 
     def study(keys, phantoms, variables, dk_params):
+        F = len(feedbacks)
+        if keys.shape[0] != F or (kernel == "deep" and any(
+                leaf.shape[0] != F for leaf in jax.tree.leaves(dk_params))):
+            raise ValueError(f"keys and dk_params need a leading axis of {F} (one row per feedback "
+                             f"{feedbacks}); got keys {keys.shape}")
         over = _over_cells
         if kernel == "rbf":
             dk_params = None
