@@ -84,7 +84,8 @@ class ContactState(NamedTuple):
       force: () contact force along the probe axis at rest (N); equals the commanded f_z.
       normal_force: () normal force on the gel surface (N), ``force / cos(tilt)``.
       contact_fraction: () share of the face (arc × elevation) coupled to the gel, in [0, 1].
-      speed: () residual slide speed after settling (m/s); ≈ 0 when settled.
+      speed: () residual slide speed after settling (m/s): ≈ 0 for the dynamic settle, exactly 0
+        for the equilibrium settle (a state at rest by construction).
     """
 
     apex: jax.Array
