@@ -41,7 +41,7 @@ class StudyConfig:
     seed: int = 0
     image_size: int = 224
     settle: str = "equilibrium"
-    settle_iterations: int = 12
+    settle_iterations: int = 12  # = phantom.contact.EQUILIBRIUM_ITERATIONS (no jax at import here)
     physics_steps: int = 100
     timestep: float = 0.004
     n_images: int = 2290

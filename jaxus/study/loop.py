@@ -82,8 +82,8 @@ def make_closed_loop(scan_config: ScanConfig, bo_config: bo.BOConfig, kernel: st
     """
     if kernel not in ("rbf", "deep"):
         raise ValueError(f"kernel must be 'rbf' or 'deep', got {kernel!r}")
-    for fb in feedbacks:
-        _score(fb, qc_model, qs_model, {}, expectation)  # refuses an unknown feedback now
+    if unknown := sorted(set(feedbacks) - set(FEEDBACKS)):
+        raise ValueError(f"feedback must be one of {FEEDBACKS}, got {unknown}")
     plain = dataclasses.replace(bo_config, kernel="rbf", deep_kernel_params=None)
     dtype = jnp.dtype(bo_config.dtype)
 
