@@ -15,6 +15,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_simulate_dataset(sub)
     _add_iqe(sub)
     _add_study(sub)
+    _add_scan(sub)
     return parser
 
 
@@ -35,6 +36,13 @@ def _add_demo(sub) -> None:
 def _add_iqe(sub) -> None:
     """train-iqe, eval-iqe, score, pack-iqe-data (image-quality estimators; issue 5)."""
     from jaxus.iqe_flax.commands import add_subcommands
+
+    add_subcommands(sub)
+
+
+def _add_scan(sub) -> None:
+    """scan: BO online on a robot (jaxus.robot; issue 10)."""
+    from jaxus.robot.commands import add_subcommands
 
     add_subcommands(sub)
 

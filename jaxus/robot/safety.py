@@ -5,7 +5,8 @@ A pose ``p = [x, y, f_z, roll, pitch, yaw]`` (scan frame, SI units) may be sent 
     every coordinate is finite,
     low_i <= p_i <= high_i                 (region A by default; f_z's range lies in (0, max_force]),
     0 < f_z <= max_force                   (20 N, the paper's limit),
-    |p_i - previous_i| <= max_step_i       (per axis, against the last pose sent; optional).
+    |p_i - previous_i| <= max_step_i       (per axis, against the last pose sent; optional;
+                                           1e-9 of slack for rounding).
 
 With ``clamp=False`` (the default) a violating pose is refused with a :class:`SafetyError` that
 names each offending coordinate and its allowed range. With ``clamp=True`` a finite pose is clamped
@@ -22,6 +23,9 @@ import numpy as np
 from jaxus import space
 
 __all__ = ["SafetyError", "ForceLimitExceeded", "SafetyLimits"]
+
+
+STEP_TOLERANCE = 1e-9  # rounding slack of the step rule (a clamped step of exactly max_step)
 
 
 class SafetyError(ValueError):
@@ -99,7 +103,7 @@ class SafetyLimits:
         if previous is not None and self.max_step is not None and not out:
             prev = np.asarray(previous, dtype=np.float64)
             for i, (name, unit) in enumerate(zip(space.POSE_NAMES, space.POSE_UNITS, strict=True)):
-                if abs(p[i] - prev[i]) > self.max_step[i]:
+                if abs(p[i] - prev[i]) > self.max_step[i] + STEP_TOLERANCE:
                     out.append(f"{name} would change by {p[i] - prev[i]:+.4g} {unit} from "
                                f"{prev[i]:.4g}, more than the allowed step of {self.max_step[i]:g} {unit}")
         return out
