@@ -100,6 +100,7 @@ def _build(args):
             raise ValueError(f"--feedback {args.feedback} needs --estimator DIR (or use --feedback gt "
                              f"with --robot sim)")
         est_dir = scoring.find_estimator(args.estimator, args.feedback)
+        est_meta = scoring.check_estimator(est_dir, args.feedback)  # before any compile
         header["estimator"] = {"path": str(est_dir),
                                "sha256": scoring.digest(est_dir / "meta.json", est_dir / "variables.msgpack")}
     dk = None
@@ -121,9 +122,7 @@ def _build(args):
             raise ValueError(f"--phantom {args.phantom!r}: allowed {sorted(PHANTOMS)}")
         size = args.image_size
         if size is None and est_dir is not None:
-            import json
-
-            size = int(json.loads((est_dir / "meta.json").read_text())["config"]["input"]["size"])
+            size = int(est_meta["config"]["input"]["size"])
         size = 224 if size is None else size
         if size < 8:
             raise ValueError(f"--image-size must be >= 8 pixels, got {size}")

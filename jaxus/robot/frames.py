@@ -185,6 +185,15 @@ class ScanFrame:
         """``[x, y, height, roll, pitch, yaw]`` of the tool for a measured endpoint pose."""
         return self.scan_pose(*self.tool_from_endpoint(p_be, quat_to_matrix(q_be_xyzw)))
 
+    def with_origin_at_tool(self, p_bt, r_bt) -> ScanFrame:
+        """A scan frame whose origin is the tool tip at ``(p_bt, r_bt)`` and whose axes are the
+        untilted probe's there: ``R_BS = R_BT R_PT^T`` (x = lateral, z = -probe axis, up), so that
+        this very pose reads ``[0, 0, 0, 0, 0, 0]``. Measuring the frame: touch the surface at
+        the centre of region A with the probe upright, lateral along region A's x."""
+        r_bs = np.asarray(r_bt, np.float64) @ R_PT.T
+        return dataclasses.replace(self, position=tuple(np.asarray(p_bt, float).tolist()),
+                                   quaternion_xyzw=tuple(matrix_to_quat(r_bs).tolist()))
+
     def up_in_base(self) -> np.ndarray:
         """The scan frame's +z (away from the patient) in the base frame, (3,)."""
         return self.R_BS[:, 2].copy()

@@ -68,9 +68,19 @@ class OnlineBO:
         return self._init(jax.random.PRNGKey(int(seed)))
 
     def propose(self, state: bo.BOState) -> tuple[np.ndarray, bo.BOState]:
-        """The next pose (float64 (d,), SI units) and the state with the new fit and key."""
+        """The next pose (float64 (d,), SI units) and the state with the new fit and key.
+
+        A float32 proposal on the box boundary can exceed it by rounding (0.05 m in float32 is
+        0.0500000007 m), which the float64 safety gate would refuse: coordinates within 4 float32
+        ulps outside the box are put on the boundary; anything further stays for the gate to refuse.
+        """
         pose, state = self._propose(state)
-        return np.asarray(pose, np.float64), state
+        pose = np.asarray(pose, np.float64)
+        low, high = np.asarray(self.config.low), np.asarray(self.config.high)
+        eps = 4 * np.finfo(np.float32).eps
+        pose = np.where((pose < low) & (low - pose <= eps * np.maximum(1.0, np.abs(low))), low, pose)
+        pose = np.where((pose > high) & (pose - high <= eps * np.maximum(1.0, np.abs(high))), high, pose)
+        return pose, state
 
     def update(self, state: bo.BOState, pose, quality: float) -> bo.BOState:
         # NumPy conversions: jnp.asarray(x, dtype) would dispatch (and compile) a convert op

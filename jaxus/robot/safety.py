@@ -70,7 +70,7 @@ class SafetyLimits:
         if not all(np.isfinite(low + high)) or not all(a < b for a, b in zip(low, high, strict=True)):
             raise ValueError(f"need finite low < high per axis, got low={low}, high={high}")
         if not (np.isfinite(self.max_force) and 0 < self.max_force <= space.MAX_FORCE):
-            raise ValueError(f"max_force must be in (0, {space.MAX_FORCE}] N, got {self.max_force!r}")
+            raise ValueError(f"max_force must be in (0, {space.MAX_FORCE:g}] N, got {self.max_force!r}")
         i_f = space.POSE_NAMES.index("f_z")
         if not 0 < high[i_f] or low[i_f] < 0:
             raise ValueError(f"the f_z range must lie in [0, max_force], got [{low[i_f]}, {high[i_f]}]")

@@ -65,7 +65,10 @@ __all__ = [
     "RosCaptureConfig",
     "SawyerRobot",
     "RosImageSource",
+    "ForceLimitDuringMove",
     "load_config",
+    "measure_scan_frame",
+    "scan_frame_toml",
     "JOINT_NAMES",
 ]
 
@@ -271,6 +274,11 @@ def load_config(path) -> SawyerConfig:
 
 
 # -- ROS helpers -----------------------------------------------------------------------------
+class ForceLimitDuringMove(ForceLimitExceeded, RobotError):
+    """The measured force exceeded the limit during a move (the probe has been retracted); both a
+    :class:`ForceLimitExceeded` and a :class:`RobotError`."""
+
+
 class _Aborted(Exception):
     """A move was superseded by a retract (internal; never escapes ``move``)."""
 
@@ -378,6 +386,9 @@ class SawyerRobot(GatedRobot):
             import rosgraph
 
             self.master_uri = rosgraph.get_master_uri()
+            if cfg.ros.master_uri and cfg.ros.master_uri.rstrip("/") != self.master_uri.rstrip("/"):
+                raise RobotError(f"this process's ROS node already uses the master {self.master_uri}; "
+                                 f"cannot switch to [ros] master_uri = {cfg.ros.master_uri!r}")
             self._check_master(what="at start")
         limb = cfg.ros.limb
         self.topics = {
@@ -393,7 +404,7 @@ class SawyerRobot(GatedRobot):
         self._ik_lock = threading.Lock()
         self._gen = 0
         self._state = None  # (time.monotonic(), EndpointState)
-        self._joints = None  # (time.monotonic(), {name: position})
+        self._joints = None  # (time.monotonic(), [position of each of self.joint_names])
         self._joint_target: list[float] | None = None
         self._interaction_on = False
         self._last_master_check = 0.0
@@ -406,7 +417,8 @@ class SawyerRobot(GatedRobot):
         self._pub_joint = rospy.Publisher(self.topics["joint_command"], self.msgs.JointCommand,
                                           queue_size=1, tcp_nodelay=True)
         self._pub_ic = rospy.Publisher(self.topics["interaction"], self.msgs.InteractionControlCommand,
-                                       queue_size=10, latch=True)
+                                       queue_size=10)  # not latched: a restarted controller must not
+        # receive an old force command
         self._pub_speed = rospy.Publisher(self.topics["speed_ratio"], Float64, queue_size=1, latch=True)
         self._ik_proxy = None  # a persistent connection, made once the service is up (works without
         # the master, so a retract can still solve IK after the master is lost)
@@ -714,7 +726,7 @@ class SawyerRobot(GatedRobot):
             msg = self._fresh_state(gen)
             force = float(self.tool_wrench(msg)[2])
             if not math.isfinite(force) or force > self.limits.max_force:
-                raise ForceLimitExceeded(f"measured force {force:.3g} N exceeds the limit of "
+                raise ForceLimitDuringMove(f"measured force {force:.3g} N exceeds the limit of "
                                          f"{self.limits.max_force:g} N while settling at f_z = {f_z:g} N; "
                                          f"probe retracted")
             lin = msg.twist.linear
@@ -775,8 +787,12 @@ class SawyerRobot(GatedRobot):
             raise RobotError(f"retract: {err}") from None
 
     def close(self) -> None:
+        """Release ROS resources (the node itself lives as long as the process). A probe still under
+        force control is retracted first."""
         if self._closed:
             return
+        if self._interaction_on:
+            self._retract_quietly()
         self._closed = True
         for s in getattr(self, "_subs", []):
             s.unregister()
@@ -788,3 +804,52 @@ class SawyerRobot(GatedRobot):
         if getattr(self, "_image_source", None) is not None:
             self._image_source.close()
         super().close()
+
+
+# -- measuring the scan frame ----------------------------------------------------------------
+def measure_scan_frame(config: SawyerConfig, timeout_s: float | None = None) -> frames.ScanFrame:
+    """The scan frame at the probe's current pose (:meth:`frames.ScanFrame.with_origin_at_tool`),
+    from one ``endpoint_state`` message and the config's ``[probe]`` tool offset. Moves nothing."""
+    import rospy
+
+    from jaxus.robot.intera import load
+
+    msgs = load()
+    if not rospy.core.is_initialized():
+        if config.ros.master_uri:
+            os.environ["ROS_MASTER_URI"] = config.ros.master_uri
+        rospy.init_node(config.ros.node_name + "_measure", anonymous=True, disable_signals=True)
+    topic = f"/robot/limb/{config.ros.limb}/endpoint_state"
+    t = config.ros.connect_timeout_s if timeout_s is None else timeout_s
+    try:
+        msg = rospy.wait_for_message(topic, msgs.EndpointState, timeout=t)
+    except rospy.ROSException as err:
+        raise RobotError(f"no message on {topic} within {t:g} s: {err}") from None
+    p, q = msg.pose.position, msg.pose.orientation
+    p_bt, r_bt = config.frame.tool_from_endpoint([p.x, p.y, p.z], frames.quat_to_matrix([q.x, q.y, q.z, q.w]))
+    return config.frame.with_origin_at_tool(p_bt, r_bt)
+
+
+def scan_frame_toml(frame: frames.ScanFrame) -> str:
+    """The ``[scan_frame]`` table of ``frame``, to paste into a config file."""
+    fmt = ", ".join
+    return (f"[scan_frame]\nposition = [{fmt(f'{v:.6f}' for v in frame.position)}]\n"
+            f"quaternion_xyzw = [{fmt(f'{v:.9f}' for v in frame.quaternion_xyzw)}]\n")
+
+
+def main(argv=None) -> int:
+    """``python -m jaxus.robot.sawyer measure-frame --config FILE``: print the ``[scan_frame]``
+    table for the probe's current pose."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m jaxus.robot.sawyer", description=main.__doc__)
+    sub = ap.add_subparsers(dest="command", required=True)
+    m = sub.add_parser("measure-frame", help="print [scan_frame] for the probe's current pose")
+    m.add_argument("--config", required=True, help="the robot config (its [scan_frame] is ignored)")
+    args = ap.parse_args(argv)
+    print(scan_frame_toml(measure_scan_frame(load_config(args.config))), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["FEEDBACKS", "find_estimator", "find_deep_kernel", "make_scorer", "digest"]
+__all__ = ["FEEDBACKS", "find_estimator", "check_estimator", "find_deep_kernel", "make_scorer", "digest"]
 
 FEEDBACKS = ("qc", "qs", "gt")
 _KINDS = {"qc": ("classifier-ssop", "classifier-bilinear"), "qs": ("unet",)}
@@ -71,6 +71,22 @@ def find_deep_kernel(path, feedback: str) -> Path:
                 "give a file from jaxus.deep_kernel.save or a `jaxus study` directory")
 
 
+def check_estimator(estimator_dir, feedback: str) -> dict:
+    """The estimator's ``meta.json``, after checking that its kind can give ``feedback``."""
+    import json
+
+    meta_file = Path(estimator_dir) / "meta.json"
+    try:
+        meta = json.loads(meta_file.read_text())
+        kind = meta["kind"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"{meta_file}: not a readable estimator description ({err})") from err
+    if kind not in _KINDS[feedback]:
+        raise ValueError(f"{estimator_dir}: a {kind!r} estimator cannot give {feedback}; "
+                         f"{feedback} needs one of {_KINDS[feedback]}")
+    return meta
+
+
 def make_scorer(feedback: str, estimator_dir=None, *, f_min: float = 0.0,
                 image_shape: tuple[int, int] = (224, 224), expectation: bool = False):
     """A host function ``(image, observation) -> float`` and its compile time (s).
@@ -91,10 +107,8 @@ def make_scorer(feedback: str, estimator_dir=None, *, f_min: float = 0.0,
 
     if estimator_dir is None:
         raise ValueError(f"feedback {feedback!r} needs an estimator directory (--estimator DIR)")
-    model, variables, meta = load_estimator(estimator_dir)
-    if meta["kind"] not in _KINDS[feedback]:
-        raise ValueError(f"{estimator_dir}: a {meta['kind']!r} estimator cannot give {feedback}; "
-                         f"{feedback} needs one of {_KINDS[feedback]}")
+    check_estimator(estimator_dir, feedback)
+    model, variables, _ = load_estimator(estimator_dir)
 
     def score(variables, image, force):
         if feedback == "qc":
