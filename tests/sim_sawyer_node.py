@@ -8,7 +8,8 @@ frame; the wrench is what the robot exerts, about the endpoint), ``/robot/joint_
 B-mode image (``sensor_msgs/Image`` mono8 on ``--image-topic``); subscribes to ``joint_command``
 (POSITION_MODE), ``interaction_control_command`` and ``set_speed_ratio``; serves
 ``/ExternalTools/right/PositionKinematicsNode/IKService``; ``/sim_sawyer/stall`` (std_srvs/SetBool)
-stops/resumes all publishing (a hung robot).
+stops/resumes all publishing (a hung robot); ``/sim_sawyer/spike`` adds 25 N to the measured
+contact force (a force spike).
 
 Fake kinematics: the 7 "joints" encode the endpoint pose — position (3), the rotation vector of
 ``R_ref^T R_BE`` (3; ``R_ref`` = the endpoint orientation of the untilted probe) and 0 — so the
@@ -122,6 +123,14 @@ class SimSawyer:
             return SetBoolResponse(success=True, message="stalled" if self.stalled else "running")
 
         rospy.Service("/sim_sawyer/stall", SetBool, stall)
+
+        def spike(req):
+            self.spike = 25.0 if req.data else 0.0
+            self.record({"kind": "spike", "spike_n": self.spike})
+            return SetBoolResponse(success=True, message=f"spike {self.spike} N")
+
+        self.spike = 0.0
+        rospy.Service("/sim_sawyer/spike", SetBool, spike)
         self.rate_hz = args.rate
         self.image_every = max(1, round(args.rate / args.image_rate))
 
@@ -266,7 +275,7 @@ class SimSawyer:
                 q = frames.matrix_to_quat(self.r)
                 st.pose = Pose(position=Point(*self.p), orientation=Quaternion(*q))
                 st.twist = Twist(linear=Vector3(*v), angular=Vector3(*w))
-                f_b = force * r_bt[:, 2]
+                f_b = (force + (self.spike if force > 0 else 0.0)) * r_bt[:, 2]
                 tau_b = np.cross(p_bt - self.p, f_b)
                 st.wrench = Wrench(force=Vector3(*f_b), torque=Vector3(*tau_b))
                 st.valid = True

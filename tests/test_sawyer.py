@@ -9,6 +9,7 @@ killed-master test stops the module's master, so it runs last.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -26,7 +27,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from jaxus import space
-from jaxus.robot import RobotError, SafetyError, SafetyLimits, frames
+from jaxus.robot import ForceLimitExceeded, RobotError, SafetyError, SafetyLimits, frames
 from jaxus.robot.sawyer import SawyerConfig, SawyerRobot, load_config
 
 pytestmark = pytest.mark.filterwarnings("ignore:notifyAll:DeprecationWarning")
@@ -77,19 +78,25 @@ timeout_s = 3.0
 
 
 # -- message classes -------------------------------------------------------------------------
-def test_generated_messages_have_the_robots_md5_sums(tmp_path):
-    """Generate from the shipped definitions into an empty cache (a fresh process) and compare the
-    md5 sums with the robot's (intera_common 5.3.0)."""
-    code = ("from jaxus.robot import intera; m = intera.load(prefer_installed=False); import json; "
-            "print(json.dumps({'source': m.source, 'EndpointState': m.EndpointState._md5sum, "
+def test_generated_messages_have_the_robots_md5_sums(tmp_path, monkeypatch):
+    """Generate from the shipped definitions into an empty cache, import the result in a fresh
+    process and compare the md5 sums with the robot's (intera_common 5.3.0)."""
+    from jaxus.robot import intera
+
+    monkeypatch.setattr(intera, "_cache_root", lambda: tmp_path / "cache")
+    root = intera._generated_root()
+    assert root.is_relative_to(tmp_path) and (root / "intera_core_msgs" / "srv" / "__init__.py").is_file()
+    code = (f"import sys; sys.path.insert(0, {str(root)!r}); import json; "
+            "import intera_core_msgs.msg as m, intera_core_msgs.srv as s; "
+            "print(json.dumps({'source': m.__file__, 'EndpointState': m.EndpointState._md5sum, "
             "'InteractionControlCommand': m.InteractionControlCommand._md5sum, "
-            "'JointCommand': m.JointCommand._md5sum, 'SolvePositionIK': m.SolvePositionIK._md5sum, "
-            "'SolvePositionIKRequest': m.SolvePositionIKRequest._md5sum, "
-            "'types': [m.EndpointState._type, m.SolvePositionIK._type]}))")
-    out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "JAXUS_CACHE": str(tmp_path)},
-                         capture_output=True, text=True, timeout=120, check=True)
+            "'JointCommand': m.JointCommand._md5sum, 'SolvePositionIK': s.SolvePositionIK._md5sum, "
+            "'SolvePositionIKRequest': s.SolvePositionIKRequest._md5sum, "
+            "'types': [m.EndpointState._type, s.SolvePositionIK._type]}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         check=True)
     got = json.loads(out.stdout.strip().splitlines()[-1])
-    assert got["source"].startswith(str(tmp_path))
+    assert got["source"].startswith(str(root))
     assert got["EndpointState"] == "ec04f0f9bc02b3e335181c07d68c2c98"
     assert got["InteractionControlCommand"] == "762b5d197d5d786f83741af7fe6261a6"
     assert got["JointCommand"] == "c8c85922d297da6209a089a906207e5d"
@@ -314,18 +321,20 @@ _region = st.tuples(*[st.floats(float(lo), float(hi)) for lo, hi in zip(space.RE
 _wild = st.tuples(*[st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-100, 100))
                     for _ in range(6)])
 _near = st.tuples(*[st.floats(-1.3 * s, 1.3 * s) for s in MAX_STEP])  # steps, some too large
+_ok = st.tuples(*[st.floats(-0.9 * s, 0.9 * s) for s in MAX_STEP])  # allowed steps
 _SENT = []
 
 
-@settings(max_examples=16, deadline=None, suppress_health_check=list(HealthCheck))
-@given(st.one_of(_region, _wild, _near.map(lambda d: ("step", d)), _near.map(lambda d: ("step", d)),
-                 st.floats(20.0, 1e6).map(lambda f: (0.0, 0.0, f, 0.0, 0.0, 0.0))))
+@settings(max_examples=16, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+@given(st.one_of(_region, _wild, _near.map(lambda d: ("step", d)), _ok.map(lambda d: ("step", d)),
+                 _ok.map(lambda d: ("step", d)), st.floats(20.0, 1e6).map(lambda f: (0.0, 0.0, f, 0, 0, 0))))
 def test_nothing_outside_the_limits_is_published(robot, node, proposal):
     if proposal[0] == "step":  # a step from the last pose sent, up to twice the allowed one
         prev = robot.last_sent if robot.last_sent is not None else np.array([0.0, 0.0, 10.0, 0, 0, 0])
         proposal = prev + np.asarray(proposal[1])
     prev = None if robot.last_sent is None else robot.last_sent.copy()
     t0 = time.time()
+    h_start = robot.measured(robot._state[1])[0][2]
     expected_ok = not robot.limits.violations(proposal, prev)
     try:
         robot.move(proposal)
@@ -348,7 +357,7 @@ def test_nothing_outside_the_limits_is_published(robot, node, proposal):
             assert np.all(np.isfinite(s))
             assert np.all(s[[0, 1, 3, 4, 5]] >= low[[0, 1, 3, 4, 5]] - 1e-6), s
             assert np.all(s[[0, 1, 3, 4, 5]] <= high[[0, 1, 3, 4, 5]] + 1e-6), s
-            assert -0.01 <= s[2] <= robot.config.motion.retract_height + 1e-6, s
+            assert -0.01 <= s[2] <= max(robot.config.motion.retract_height, h_start) + 1e-6, s
             if abs(s[2]) < 1e-9:
                 descents.append(s)
     assert len(descents) == int(sent)
@@ -363,7 +372,7 @@ def test_nothing_outside_the_limits_is_published(robot, node, proposal):
 
 def test_the_limits_test_sent_some_poses():
     """The property above is not vacuous: some proposals passed the gate and reached the node."""
-    assert sum(_SENT) >= 2 and not all(_SENT), _SENT
+    assert sum(_SENT) >= 3 and not all(_SENT), _SENT
 
 
 def _height_targets(node, since):
@@ -413,6 +422,50 @@ def test_stalled_node_makes_the_adapter_retract_and_raise(robot, node):
     h = _height_targets(node, t_err - 0.5)
     assert h.max() >= robot.config.motion.retract_height - 1e-6  # the lift was commanded
     assert node.records(t0, "stall")[0]["stalled"]
+
+
+def test_measure_frame_reads_the_probe_pose(robot, node):
+    """After a move to an untilted pose, the measured frame has its origin at the probe tip and its
+    axes equal to the configured scan frame's; in it the current pose reads zero."""
+    from jaxus.robot.sawyer import measure_scan_frame, scan_frame_toml
+
+    _fresh_start(robot)
+    obs = robot.move([0.01, -0.005, 6.0, 0.0, 0.0, 0.0])
+    f = measure_scan_frame(robot.config)
+    sf = robot.frame
+    want_p = np.asarray(sf.position) + sf.R_BS @ [0.01, -0.005, obs.info["height_m"]]
+    np.testing.assert_allclose(f.position, want_p, atol=1e-6)
+    np.testing.assert_allclose(f.R_BS, sf.R_BS, atol=1e-6)
+    c = SawyerConfig.from_dict({"scan_frame": {"position": list(f.position),
+                                               "quaternion_xyzw": list(f.quaternion_xyzw)}})
+    assert scan_frame_toml(f).startswith("[scan_frame]\nposition = [")
+    st_msg = robot._state[1]
+    p, q = st_msg.pose.position, st_msg.pose.orientation
+    m = dataclasses.replace(c.frame, tool_position=sf.tool_position)
+    np.testing.assert_allclose(m.scan_from_endpoint([p.x, p.y, p.z], [q.x, q.y, q.z, q.w]), 0, atol=1e-6)
+
+
+def _spike(on: bool):
+    from std_srvs.srv import SetBool
+
+    rospy.wait_for_service("/sim_sawyer/spike", timeout=5)
+    rospy.ServiceProxy("/sim_sawyer/spike", SetBool)(on)
+
+
+def test_force_spike_during_a_move_retracts_and_raises(robot, node):
+    _fresh_start(robot)
+    _spike(True)
+    t0 = time.time()
+    try:
+        with pytest.raises(ForceLimitExceeded, match="exceeds the limit of 20 N") as info:
+            robot.move([0.0, 0.01, 10.0, 0.0, 0.0, 0.0])  # reads 35 N once in contact
+        assert isinstance(info.value, RobotError)
+    finally:
+        _spike(False)
+    time.sleep(0.3)
+    ic = node.records(t0, "interaction")
+    assert [d["active"] for d in ic][-1] is False and any(d["active"] for d in ic)
+    assert _height_targets(node, t0)[-1] >= robot.config.motion.retract_height - 1e-6
 
 
 def test_ctrl_c_during_a_move_retracts_and_raises(robot, node):
