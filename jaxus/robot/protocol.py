@@ -127,6 +127,9 @@ class GatedRobot:
                 f"no observation within the watchdog timeout of {self.watchdog_s:g} s "
                 f"(waited {time.monotonic() - t0:.1f} s) for pose {safe.tolist()}; probe retracted"
             ) from None
+        except KeyboardInterrupt:  # Ctrl-C while waiting: the move may still be in flight
+            self._retract_quietly()
+            raise
         except Exception as err:
             self._retract_quietly()
             if isinstance(err, RobotError):
