@@ -6,6 +6,7 @@ BO, and hands them to :func:`jaxus.robot.online.run_scan`. Registered in ``jaxus
 
 from __future__ import annotations
 
+import signal
 import sys
 from pathlib import Path
 
@@ -101,15 +102,16 @@ def _build(args):
                              f"with --robot sim)")
         est_dir = scoring.find_estimator(args.estimator, args.feedback)
         est_meta = scoring.check_estimator(est_dir, args.feedback)  # before any compile
-        header["estimator"] = {"path": str(est_dir),
-                               "sha256": scoring.digest(est_dir / "meta.json", est_dir / "variables.msgpack")}
+        header["estimator_path"] = str(est_dir.resolve())
+        header["estimator_sha256"] = scoring.digest(est_dir / "meta.json", est_dir / "variables.msgpack")
     dk = None
     if args.kernel == "deep":
         if args.deep_kernel is None:
             raise ValueError("--kernel deep needs --deep-kernel (a φ_D file or a study directory)")
         dk_path = scoring.find_deep_kernel(args.deep_kernel, "qc" if args.feedback == "gt" else args.feedback)
         dk = deep_kernel.load(dk_path)
-        header["deep_kernel"] = {"path": str(dk_path), "sha256": scoring.digest(dk_path)}
+        header["deep_kernel_path"] = str(Path(dk_path).resolve())
+        header["deep_kernel_sha256"] = scoring.digest(dk_path)
     # the BO searches the box the safety gate allows (region A unless narrowed)
     config = bo.BOConfig(n_steps=args.steps, n_init=args.init, kernel=args.kernel,
                          deep_kernel_params=dk, low=limits.low, high=limits.high)
@@ -139,7 +141,8 @@ def _build(args):
         f_min = 0.0 if args.f_min is None else args.f_min
         robot = SawyerRobot.from_config(args.robot_config, limits=limits, watchdog_s=args.watchdog)
         image_shape = tuple(robot.image_shape)
-        header.update(robot_config=str(Path(args.robot_config).resolve()))
+        header.update(robot_config_path=str(Path(args.robot_config).resolve()),
+                      robot_config_sha256=scoring.digest(args.robot_config))
     robot_s = time.perf_counter() - t0
     header["f_min"] = f_min
     try:
@@ -150,6 +153,10 @@ def _build(args):
         robot.close()
         raise
     return robot, bo_, scorer, header, {"robot": robot_s, "estimator": score_s, "bo": bo_.compile_s}
+
+
+def _terminate(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
 
 
 def _scan(args) -> int:
@@ -166,6 +173,7 @@ def _scan(args) -> int:
     print("compiled before the first move (s): " + ", ".join(f"{k} {v:.1f}" for k, v in compile_s.items()),
           file=sys.stderr)
     status = (lambda line: None) if args.quiet else None
+    signal.signal(signal.SIGTERM, _terminate)  # `kill PID` retracts the probe like Ctrl-C
     log = Path(args.out) / "log.jsonl"
     try:
         with robot:

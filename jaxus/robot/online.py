@@ -130,8 +130,10 @@ def replay(bo_: OnlineBO, seed: int, records: list[dict], log_path=None) -> bo.B
 
 
 def _check_header(logged: dict, header: dict, path) -> None:
+    """Refuse a resume whose settings differ from the log's (paths may change; contents may not:
+    files are compared by their ``*_sha256`` digests)."""
     diff = {k: (logged.get(k), v) for k, v in runlog.jsonable(header).items()
-            if k not in ("created", "jaxus_argv") and logged.get(k) != v}
+            if k != "created" and not k.endswith("_path") and logged.get(k) != v}
     if diff:
         lines = "; ".join(f"{k}: logged {a!r}, now {b!r}" for k, (a, b) in diff.items())
         raise ResumeMismatch(f"{path}: --resume with other settings than the logged run ({lines}); "
