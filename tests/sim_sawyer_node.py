@@ -190,6 +190,7 @@ class SimSawyer:
                 resp.result_type.append(2)
             resp.joints.append(js)
         self.record({"kind": "ik", "md5": req._md5sum, "poses": poses, "tip_names": list(req.tip_names),
+                     "seed_mode": int(req.seed_mode), "n_seeds": len(req.seed_angles),
                      "scan": [self.frame.scan_from_endpoint(p[:3], p[3:]).tolist() for p in poses]})
         return resp
 

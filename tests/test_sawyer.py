@@ -30,7 +30,7 @@ from jaxus import space
 from jaxus.robot import ForceLimitExceeded, RobotError, SafetyError, SafetyLimits, frames
 from jaxus.robot.sawyer import SawyerConfig, SawyerRobot, load_config
 
-pytestmark = pytest.mark.filterwarnings("ignore:notifyAll:DeprecationWarning")
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning:rospy")  # Debian rospy 1.15
 try:
     import genpy  # noqa: F401
     import rospy
@@ -268,11 +268,34 @@ def node(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def robot(node):
+    """The adapter in this process (rospy.init_node: once per process). Afterwards rospy is shut
+    down and what it changed (environment, root logger) restored for the other test modules."""
+    import logging
+
     node.wait_ready()
+    keys = ("ROS_MASTER_URI", "ROS_IP", "ROS_LOG_DIR", "ROS_LOG_FILENAME")
+    env = {k: os.environ.get(k) for k in keys}
+    root = logging.getLogger()
+    level, handlers = root.level, list(root.handlers)
     os.environ.update(ROS_MASTER_URI=node.master.uri, ROS_IP="127.0.0.1", ROS_LOG_DIR=str(node.tmp / "log"))
     limits = SafetyLimits(max_step=MAX_STEP)
     node.robot = SawyerRobot.from_config(node.config, limits=limits, watchdog_s=60.0)
-    return node.robot
+    yield node.robot
+    node.robot.close()
+    rospy.signal_shutdown("jaxus tests done")
+    for h in list(root.handlers):
+        if h not in handlers:
+            root.removeHandler(h)
+            h.close()
+    for h in handlers:
+        if h not in root.handlers:
+            root.addHandler(h)
+    root.setLevel(level)
+    for k, v in env.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
 
 
 def _close(a, b, tol):
@@ -310,7 +333,10 @@ def test_move_reaches_the_node_with_force_on_z_only(robot, node):
         # the approach passed above the target, at the approach height
         ik = [s for d in node.records(t_move, "ik") for s in d["scan"]]
         assert any(_close(s, [pose[0], pose[1], 0.02, *pose[3:]], 1e-6) for s in ik)
-        assert all(d["md5"] == "b09dd99695bb18639bfea7c92d0a89ca" for d in node.records(t_move, "ik"))
+        for d in node.records(t_move, "ik"):
+            assert d["md5"] == "b09dd99695bb18639bfea7c92d0a89ca"
+            assert d["tip_names"] == ["right_hand"] * len(d["poses"]) and d["seed_mode"] == 0
+            assert d["n_seeds"] == len(d["poses"])  # seeded with the current joints
     jc = node.records(t0, "joint_command")
     assert jc and all(d["mode"] == 1 and d["md5"] == "c8c85922d297da6209a089a906207e5d" for d in jc)
     assert node.records(0, "speed_ratio")[0]["value"] == 0.2

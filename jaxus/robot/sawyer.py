@@ -555,9 +555,16 @@ class SawyerRobot(GatedRobot):
 
     def _ik(self, poses_scan, gen):
         """Joint solutions (n, 7) for scan-frame poses (n, 6) = [x, y, height, roll, pitch, yaw]."""
+        from sensor_msgs.msg import JointState
+
         Pose, Point, Quaternion, PoseStamped = self._geo
         req = self.msgs.SolvePositionIKRequest()
+        req.seed_mode = 0  # SEED_AUTO: the user seed first (the current joints), then the robot's
+        seed = None if self._joints is None else JointState(name=list(self.joint_names),
+                                                             position=list(self._joints[1]))
         for s in poses_scan:
+            if seed is not None:
+                req.seed_angles.append(seed)
             p, q = self.frame.endpoint_pose(*s)
             ps = PoseStamped(pose=_pose_msg(Pose, Point, Quaternion, p, q))
             ps.header.frame_id = "base"
