@@ -74,6 +74,7 @@ motion_timeout_s = 5.0
 [capture]
 ros_topic = "{IMAGE_TOPIC}"
 timeout_s = 3.0
+image_size = [16, 16]
 """
 
 
@@ -206,13 +207,23 @@ def test_config_errors_name_the_key(tmp_path):
         cfg(base + "[capture]\ndevise = 0\n")
     with pytest.raises(ValueError, match="retract_height"):
         cfg(base + "[motion]\nretract_height = 0.01\n")
+    with pytest.raises(ValueError, match="image_size must be"):
+        cfg(base + "[capture]\nfolder = '.'\nimage_size = [2, 2]\n")
     with pytest.raises(ValueError, match="force_sign"):
         cfg(base + "[probe]\nforce_sign = 2\n")
 
 
+def test_images_are_resized_by_area_averaging():
+    from jaxus.robot.sawyer import fit_image
+
+    img = np.random.default_rng(2).random((32, 48)).astype(np.float32)
+    np.testing.assert_allclose(fit_image(img, (16, 24)), img.reshape(16, 2, 24, 2).mean((1, 3)), atol=1e-6)
+    assert fit_image(img, (32, 48)) is img or np.array_equal(fit_image(img, (32, 48)), img)
+
+
 def test_example_config_loads():
     c = load_config(ROOT / "docs" / "sawyer.example.toml")
-    assert c.probe.endpoint == "right_hand" and c.capture is not None
+    assert c.probe.endpoint == "right_hand" and c.capture is not None and c.image_size == (224, 224)
 
 
 # -- the node --------------------------------------------------------------------------------
@@ -304,6 +315,7 @@ def _close(a, b, tol):
 
 def test_move_reaches_the_node_with_force_on_z_only(robot, node):
     assert robot.msgs.JointCommand._md5sum == "c8c85922d297da6209a089a906207e5d"
+    assert robot.image_shape == (16, 16)
     t0 = time.time()
     poses = [np.array([0.0, 0.0, 10.0, 0.0, 0.0, 0.0]), np.array([0.02, -0.01, 14.0, 0.1, -0.1, 0.2])]
     for pose in poses:
@@ -500,7 +512,7 @@ def test_ctrl_c_during_a_move_retracts_and_raises(robot, node):
     t0 = time.time()
     timer = threading.Timer(0.25, os.kill, (os.getpid(), signal.SIGINT))
     timer.start()
-    with pytest.raises(RobotError, match="Ctrl-C"):
+    with pytest.raises(KeyboardInterrupt):  # GatedRobot.move retracts, then re-raises it
         robot.move([-0.02, 0.0, 12.0, 0.0, 0.1, -0.2])  # lift + approach + descent: > 1 s
     timer.join()
     time.sleep(0.3)

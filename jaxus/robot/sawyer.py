@@ -31,7 +31,8 @@ One move to a gated pose ``[x, y, f_z, roll, pitch, yaw]`` (scan frame, :mod:`ja
 
 Any error — IK failure, a timeout, ``endpoint_state`` older than ``ros.state_timeout_s`` (the robot
 stopped publishing), the ROS master unreachable (checked every ``ros.master_check_s``), a measured
-force above the limit, Ctrl-C — raises a :class:`RobotError` naming it, and the probe is retracted:
+force above the limit — raises a :class:`RobotError` naming it, and the probe is retracted (Ctrl-C
+too: :meth:`GatedRobot.move` retracts and re-raises the KeyboardInterrupt):
 hold the measured pose, interaction control off, straight up along the scan frame's +z to
 ``motion.retract_height`` above the surface. Every command passes :class:`GatedRobot`'s gate first;
 retract invalidates any command still in flight from the move it interrupts (a generation counter
@@ -67,6 +68,7 @@ __all__ = [
     "RosImageSource",
     "ForceLimitDuringMove",
     "load_config",
+    "fit_image",
     "measure_scan_frame",
     "scan_frame_toml",
     "JOINT_NAMES",
@@ -217,6 +219,7 @@ class SawyerConfig:
     motion: MotionConfig = MotionConfig()
     interaction: InteractionConfig = InteractionConfig()
     capture: CaptureConfig | RosCaptureConfig | None = None
+    image_size: tuple = (224, 224)  # [capture] image_size: (H, W) every image is resized to
 
     @classmethod
     def from_dict(cls, d: dict, *, base_dir: Path | None = None) -> SawyerConfig:
@@ -240,8 +243,17 @@ class SawyerConfig:
         except ValueError as err:
             raise ValueError(f"[scan_frame]/[probe]: {err}") from err
         capture = None
+        image_size = (224, 224)
         if "capture" in d:
             c = dict(d["capture"])
+            if "image_size" in c:
+                image_size = c.pop("image_size")
+                ok = (isinstance(image_size, list | tuple) and len(image_size) == 2
+                      and all(isinstance(v, int) and v >= 8 for v in image_size))
+                if not ok:
+                    raise ValueError(f"[capture] image_size must be [height, width], integers >= 8, got "
+                                     f"{image_size!r}")
+                image_size = tuple(image_size)
             if "ros_topic" in c:
                 capture = _from_table(RosCaptureConfig, c, "capture")
             else:
@@ -254,7 +266,7 @@ class SawyerConfig:
         return cls(frame=frame, ros=ros, probe=probe,
                    motion=_from_table(MotionConfig, d.get("motion", {}), "motion"),
                    interaction=_from_table(InteractionConfig, d.get("interaction", {}), "interaction"),
-                   capture=capture)
+                   capture=capture, image_size=image_size)
 
 
 def load_config(path) -> SawyerConfig:
@@ -271,6 +283,18 @@ def load_config(path) -> SawyerConfig:
         return SawyerConfig.from_dict(d, base_dir=path.parent)
     except ValueError as err:
         raise ValueError(f"{path}: {err}") from None
+
+
+def fit_image(image: np.ndarray, size) -> np.ndarray:
+    """``image`` (h, w) float32 resized to ``size = (H, W)`` by area averaging (``cv2.INTER_AREA``);
+    unchanged if it already has that shape. The paper's estimators take 224×224 images."""
+    size = tuple(int(v) for v in size)
+    image = np.asarray(image, np.float32)
+    if image.shape == size:
+        return image
+    import cv2
+
+    return cv2.resize(image, (size[1], size[0]), interpolation=cv2.INTER_AREA)
 
 
 # -- ROS helpers -----------------------------------------------------------------------------
@@ -437,6 +461,11 @@ class SawyerRobot(GatedRobot):
             raise
         self._streamer = threading.Thread(target=self._stream, name="jaxus-sawyer-cmd", daemon=True)
         self._streamer.start()
+
+    @property
+    def image_shape(self) -> tuple[int, int]:
+        """(H, W) of every observation's image (``[capture] image_size``)."""
+        return tuple(self.config.image_size)
 
     @classmethod
     def from_config(cls, path, *, limits: SafetyLimits | None = None, watchdog_s: float | None = 30.0,
@@ -713,6 +742,7 @@ class SawyerRobot(GatedRobot):
             msg, force = self._settle(f_z, gen)
             t_settled = time.monotonic()
             image = None if self._image_source is None else self._image_source.read()
+            image = None if image is None else fit_image(image, self.config.image_size)
             self._fresh_state(gen)
         except _Aborted:
             raise RobotError("the move was interrupted by a retract") from None
@@ -755,15 +785,6 @@ class SawyerRobot(GatedRobot):
                                  f"{v * 1e3:.1f} mm/s (limit {m.settle_speed * 1e3:g}), angular speed "
                                  f"{w:.3f} rad/s (limit {m.settle_angular_speed:g})")
             time.sleep(0.01)
-
-    def move(self, pose) -> Observation:
-        """:meth:`GatedRobot.move`, plus Ctrl-C: a KeyboardInterrupt during the move retracts the probe
-        and raises :class:`RobotError`."""
-        try:
-            return super().move(pose)
-        except KeyboardInterrupt:
-            self._retract_quietly()
-            raise RobotError("interrupted by Ctrl-C (SIGINT) during a move; probe retracted") from None
 
     def retract(self) -> None:
         """Abort any move in flight, hold the measured pose, switch interaction control off and lift
