@@ -506,6 +506,25 @@ def test_force_spike_during_a_move_retracts_and_raises(robot, node):
     assert _height_targets(node, t0)[-1] >= robot.config.motion.retract_height - 1e-6
 
 
+def test_a_far_start_is_refused_before_any_motion(robot, node):
+    _fresh_start(robot)
+    robot.retract()
+    old = robot.config
+    robot.config = dataclasses.replace(old, motion=dataclasses.replace(old.motion,
+                                                                       max_approach_distance=0.01))
+    x_now = robot.measured(robot._state[1])[0][0]
+    t0 = time.time()
+    try:
+        with pytest.raises(RobotError, match="max_approach_distance"):
+            robot.move([0.04, 0.0, 8.0, 0.0, 0.0, 0.0])
+    finally:
+        robot.config = old
+    time.sleep(0.2)
+    # no approach or descent was solved or commanded: only the retract's hold/lift at the start pose
+    assert not [d for d in node.records(t0, "interaction") if d["active"]]
+    assert all(abs(s[0] - x_now) < 1e-4 for d in node.records(t0, "ik") for s in d["scan"])
+
+
 def test_ctrl_c_during_a_move_retracts_and_raises(robot, node):
     _fresh_start(robot)
     robot.move([0.0, 0.0, 8.0, 0.0, 0.0, 0.0])

@@ -164,6 +164,7 @@ class MotionConfig:
     waypoint_step: float = 0.005
     waypoint_angle: float = 0.05
     max_joint_step: float = 0.25
+    max_approach_distance: float = 0.3
     speed_ratio: float = 0.2
     position_tolerance: float = 0.002
     angle_tolerance: float = 0.02
@@ -735,7 +736,14 @@ class SawyerRobot(GatedRobot):
             if self._interaction_on or now_pose[2] < m.approach_height - m.position_tolerance:
                 self._hold_and_release(gen)
                 self._go([*now_pose[:2], max(now_pose[2], m.approach_height), *now_pose[3:]], gen, "lift")
-            self._go([x, y, m.approach_height, roll, pitch, yaw], gen, "approach")
+            approach = [x, y, m.approach_height, roll, pitch, yaw]
+            _, p_now, _, _ = self.measured(self._fresh_state(gen))
+            far = float(np.linalg.norm(self.frame.tool_pose(*approach)[0] - p_now))
+            if far > m.max_approach_distance:
+                raise RobotError(f"the probe tip is {far:.3f} m from the approach pose, more than "
+                                 f"max_approach_distance = {m.max_approach_distance:g} m: move the probe "
+                                 f"above the scan region first (and check [scan_frame])")
+            self._go(approach, gen, "approach")
             t_approached = time.monotonic()
             self._publish_ic(self._interaction(True, f_z), gen)
             self._set_target(self._ik([[x, y, 0.0, roll, pitch, yaw]], gen)[0], gen)
