@@ -80,8 +80,8 @@ class SimSawyer:
 
         self.rospy = rospy
         self.geo = (Pose, Point, Quaternion, Twist, Vector3, Wrench)
-        self.msgs = load()
         cfg = load_config(args.config)
+        self.msgs = load(version=cfg.ros.intera_version)
         self.frame, self.endpoint = cfg.frame, cfg.probe.endpoint
         limb = cfg.ros.limb
         self.names = [f"{limb}_j{i}" for i in range(7)]

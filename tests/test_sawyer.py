@@ -108,6 +108,27 @@ def test_generated_messages_have_the_robots_md5_sums(tmp_path, monkeypatch):
     assert got["types"] == ["intera_core_msgs/EndpointState", "intera_core_msgs/SolvePositionIK"]
 
 
+def test_intera_5_5_definitions_give_5_5s_ik_service(tmp_path):
+    """``intera_version = "5.5"``: the same three messages, intera_common 5.5's SolvePositionIK (a
+    user_seed_indices field; its md5 as genpy computes it from that file)."""
+    from jaxus.robot import intera
+
+    root = tmp_path / "gen"
+    intera.generate(root, "5.5")
+    code = (f"import sys; sys.path.insert(0, {str(root)!r}); import json; "
+            "import intera_core_msgs.msg as m, intera_core_msgs.srv as s; "
+            "print(json.dumps([m.EndpointState._md5sum, m.JointCommand._md5sum, "
+            "s.SolvePositionIK._md5sum, s.SolvePositionIKRequest._md5sum, "
+            "'user_seed_indices' in s.SolvePositionIKRequest.__slots__]))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         check=True)
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got == ["ec04f0f9bc02b3e335181c07d68c2c98", "c8c85922d297da6209a089a906207e5d",
+                   intera.MD5_5_5["SolvePositionIK"], intera.MD5_5_5["SolvePositionIKRequest"], True]
+    with pytest.raises(ValueError, match="unknown Intera version '6.0'"):
+        intera.generate(root, "6.0")
+
+
 def test_joint_command_wire_format_matches_a_hand_packed_message():
     from jaxus.robot.intera import load
 

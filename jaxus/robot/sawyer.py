@@ -106,6 +106,8 @@ class RosConfig:
     """``[ros]``: where the master is and how long to wait.
 
     master_uri: e.g. ``http://sawyer.local:11311`` (default: the ``ROS_MASTER_URI`` environment).
+    intera_version: the robot's Intera software, ``"5.3"`` or ``"5.5"`` (5.5 and later: its
+    SolvePositionIK has another md5); ignored when ``intera_core_msgs`` is installed.
     node_name: this node's name (made unique with a suffix).  limb: the Sawyer's limb, ``right``.
     connect_timeout_s: wait for the first state / the IK service / subscribers at start.
     state_timeout_s: ``endpoint_state`` older than this is an error (the robot stopped publishing).
@@ -115,6 +117,7 @@ class RosConfig:
     """
 
     master_uri: str | None = None
+    intera_version: str = "5.3"
     node_name: str = "jaxus_sawyer"
     limb: str = "right"
     connect_timeout_s: float = 10.0
@@ -124,6 +127,11 @@ class RosConfig:
     command_rate_hz: float = 100.0
 
     def __post_init__(self):
+        from jaxus.robot.intera import VERSIONS
+
+        if self.intera_version not in VERSIONS:
+            raise ValueError(f"[ros] intera_version must be one of {list(VERSIONS)} (the robot's Intera "
+                             f"software; 5.5 and later share 5.5's messages), got {self.intera_version!r}")
         _positive(self, "ros", "connect_timeout_s", "state_timeout_s", "ik_timeout_s", "master_check_s",
                   "command_rate_hz")
 
@@ -394,7 +402,7 @@ class SawyerRobot(GatedRobot):
         self.frame = cfg.frame
         from jaxus.robot.intera import load
 
-        self.msgs = load()
+        self.msgs = load(version=cfg.ros.intera_version)
         import rospy
         from geometry_msgs.msg import Point, Pose, PoseStamped, Quaternion
         from sensor_msgs.msg import JointState
@@ -850,7 +858,7 @@ def measure_scan_frame(config: SawyerConfig, timeout_s: float | None = None) -> 
 
     from jaxus.robot.intera import load
 
-    msgs = load()
+    msgs = load(version=config.ros.intera_version)
     if not rospy.core.is_initialized():
         if config.ros.master_uri:
             os.environ["ROS_MASTER_URI"] = config.ros.master_uri

@@ -7,7 +7,8 @@
 A robot workstation with the Intera SDK has the ``intera_core_msgs`` Python package: it is used as
 is. Elsewhere the classes are generated at run time by ``genpy`` (ROS 1's own generator) from the
 definitions shipped in ``definitions/`` — copied byte for byte from RethinkRobotics' intera_common
-5.3.0 (see ``definitions/SOURCES.md``) with their std/geometry/sensor_msgs dependencies — into a
+5.3.0, plus 5.5's SolvePositionIK (see ``definitions/SOURCES.md``), with their
+std/geometry/sensor_msgs dependencies — into a
 cache folder keyed by the definitions' hash, and imported from there under the real package name
 ``intera_core_msgs``. The generated ``_md5sum`` values are therefore those of the robot, so a
 publisher or a service call made with them is accepted by the robot's nodes.
@@ -27,13 +28,17 @@ import sys
 import tempfile
 from pathlib import Path
 
-__all__ = ["Messages", "load", "DEFINITIONS", "MESSAGES", "SERVICES", "generate", "ROBOT_MD5"]
+__all__ = ["Messages", "load", "DEFINITIONS", "MESSAGES", "SERVICES", "generate", "ROBOT_MD5", "VERSIONS",
+           "RosUnavailable"]
 
 DEFINITIONS = Path(__file__).resolve().parent / "definitions"
 PACKAGE = "intera_core_msgs"
 MESSAGES = ("EndpointState", "InteractionControlCommand", "JointCommand")
 SERVICES = ("SolvePositionIK",)
 DEPENDENCIES = ("std_msgs", "geometry_msgs", "sensor_msgs")
+# Intera software versions with their own definitions: 5.5 changed SolvePositionIK only (added
+# user_seed_indices); its files overlay the 5.3.0 ones.
+VERSIONS = ("5.3", "5.5")
 
 # The md5 sums of the robot's (intera_common 5.3.0) types. For the service, genpy's class carries the
 # service md5 (request and response together) and the request class the request's md5.
@@ -45,6 +50,9 @@ ROBOT_MD5 = {
     "SolvePositionIKResponse": "d47b4ca70898ba1b2f99ffdf9b81d911",
     "SolvePositionIK": "7ae4607244c30c6c631f3693cd280e45",
 }
+# Intera 5.5's SolvePositionIK, computed from intera_common's file (not checked against a robot).
+MD5_5_5 = {"SolvePositionIKRequest": "8a07bed7ecfaeb4c45bcbf0138112d26",
+           "SolvePositionIK": "bfaf95727b5cb485d8a6213686b8ea37"}
 
 
 class RosUnavailable(ImportError):
@@ -69,14 +77,28 @@ class Messages:
     SolvePositionIKRequest: type
     SolvePositionIKResponse: type
     source: str
+    version: str = "5.3"
 
 
-def _definitions_hash() -> str:
-    h = hashlib.sha256()
-    for p in sorted(DEFINITIONS.rglob("*")):
-        if p.suffix in (".msg", ".srv"):
-            h.update(str(p.relative_to(DEFINITIONS)).encode())
-            h.update(p.read_bytes())
+def _check_version(version: str) -> None:
+    if version not in VERSIONS:
+        raise ValueError(f"unknown Intera version {version!r}; allowed: {list(VERSIONS)}")
+
+
+def _definition(kind: str, name: str, version: str) -> Path:
+    """The shipped file of ``intera_core_msgs/<kind>/<name>`` for an Intera version."""
+    overlay = DEFINITIONS / f"{PACKAGE}-{version}" / kind / (name + "." + kind)
+    return overlay if overlay.is_file() else DEFINITIONS / PACKAGE / kind / (name + "." + kind)
+
+
+def _definitions_hash(version: str) -> str:
+    h = hashlib.sha256(version.encode())
+    files = [_definition("msg", n, version) for n in MESSAGES] + [_definition("srv", n, version)
+                                                                  for n in SERVICES]
+    files += sorted(p for d in DEPENDENCIES for p in (DEFINITIONS / d).rglob("*.msg"))
+    for p in files:
+        h.update(str(p.relative_to(DEFINITIONS)).encode())
+        h.update(p.read_bytes())
     return h.hexdigest()[:16]
 
 
@@ -86,9 +108,10 @@ def _cache_root() -> Path:
     return root / "intera_msgs"
 
 
-def generate(outdir: Path) -> Path:
-    """Generate the Python package ``intera_core_msgs`` (msg + srv) from :data:`DEFINITIONS` into
-    ``outdir/intera_core_msgs`` with genpy; returns that package folder."""
+def generate(outdir: Path, version: str = "5.3") -> Path:
+    """Generate the Python package ``intera_core_msgs`` (msg + srv) of an Intera version from
+    :data:`DEFINITIONS` into ``outdir/intera_core_msgs`` with genpy; returns that package folder."""
+    _check_version(version)
     try:
         import genpy.generator
         from genpy.generate_initpy import write_modules
@@ -96,9 +119,9 @@ def generate(outdir: Path) -> Path:
         raise RosUnavailable(f"cannot import genpy ({err}); {ROS_HINT}") from err
     search_path = {p: [str(DEFINITIONS / p / "msg")] for p in (PACKAGE, *DEPENDENCIES)}
     pkg = Path(outdir) / PACKAGE
-    for kind, generator, names, ext in (("msg", genpy.generator.MsgGenerator(), MESSAGES, ".msg"),
-                                        ("srv", genpy.generator.SrvGenerator(), SERVICES, ".srv")):
-        files = [str(DEFINITIONS / PACKAGE / kind / (n + ext)) for n in names]
+    for kind, generator, names in (("msg", genpy.generator.MsgGenerator(), MESSAGES),
+                                   ("srv", genpy.generator.SrvGenerator(), SERVICES)):
+        files = [str(_definition(kind, n, version)) for n in names]
         rc = generator.generate_messages(PACKAGE, files, str(pkg / kind), search_path)
         if rc:
             raise RuntimeError(f"genpy failed to generate {PACKAGE}/{kind} from {DEFINITIONS} (rc {rc})")
@@ -107,15 +130,15 @@ def generate(outdir: Path) -> Path:
     return pkg
 
 
-def _generated_root() -> Path:
+def _generated_root(version: str = "5.3") -> Path:
     """The cache folder holding the generated package (generated once per definitions hash;
     written to a temporary folder and renamed, so concurrent processes never see half a package)."""
-    root = _cache_root() / _definitions_hash()
+    root = _cache_root() / _definitions_hash(version)
     if (root / PACKAGE / "srv" / "__init__.py").is_file():
         return root
     root.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".gen-", dir=root.parent))
-    generate(tmp)
+    generate(tmp, version)
     try:
         os.rename(tmp, root)
     except OSError:  # another process won the race: use its copy
@@ -134,15 +157,21 @@ def _import_installed():
 _LOADED: Messages | None = None
 
 
-def load(prefer_installed: bool = True) -> Messages:
+def load(prefer_installed: bool = True, version: str = "5.3") -> Messages:
     """The intera message classes: the installed ``intera_core_msgs`` if importable (and
-    ``prefer_installed``), else classes generated from the shipped definitions.
+    ``prefer_installed``), else classes generated from the shipped definitions of Intera
+    ``version`` (:data:`VERSIONS`). One process holds one ``intera_core_msgs``.
 
     Raises:
       RosUnavailable: genpy / the ROS message packages are not importable.
+      RuntimeError: another version's generated classes are already imported in this process.
     """
     global _LOADED
+    _check_version(version)
     if _LOADED is not None and (prefer_installed or _LOADED.source != "installed"):
+        if _LOADED.source != "installed" and _LOADED.version != version:
+            raise RuntimeError(f"intera_core_msgs for Intera {_LOADED.version} is already imported in "
+                               f"this process; cannot also load {version}")
         return _LOADED
     msg = srv = None
     source = "installed"
@@ -158,7 +187,7 @@ def load(prefer_installed: bool = True) -> Messages:
             import std_msgs.msg  # noqa: F401
         except ImportError as err:
             raise RosUnavailable(f"cannot import the ROS message packages ({err}); {ROS_HINT}") from err
-        root = _generated_root()
+        root = _generated_root(version)
         loaded = sys.modules.get(PACKAGE)
         if loaded is not None and not str(getattr(loaded, "__file__", "")).startswith(str(root)):
             for name in [m for m in sys.modules if m == PACKAGE or m.startswith(PACKAGE + ".")]:
@@ -172,5 +201,5 @@ def load(prefer_installed: bool = True) -> Messages:
         EndpointState=msg.EndpointState, InteractionControlCommand=msg.InteractionControlCommand,
         JointCommand=msg.JointCommand, SolvePositionIK=srv.SolvePositionIK,
         SolvePositionIKRequest=srv.SolvePositionIKRequest,
-        SolvePositionIKResponse=srv.SolvePositionIKResponse, source=source)
+        SolvePositionIKResponse=srv.SolvePositionIKResponse, source=source, version=version)
     return _LOADED
