@@ -431,6 +431,8 @@ def test_nothing_outside_the_limits_is_published(robot, node, proposal):
 
 def test_the_limits_test_sent_some_poses():
     """The property above is not vacuous: some proposals passed the gate and reached the node."""
+    if not _SENT:
+        pytest.skip("runs after test_nothing_outside_the_limits_is_published in the same session")
     assert sum(_SENT) >= 3 and not all(_SENT), _SENT
 
 
