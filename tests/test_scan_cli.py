@@ -132,3 +132,21 @@ def test_bad_input_is_one_line_and_exit_2(estimator, tmp_path, capsys):
         assert code == 2 and message in err, (extra, err)
         assert len(err.strip().splitlines()) == 1 and err.startswith("jaxus scan: ")
     assert not (tmp_path / "x").exists()  # nothing written for refused input
+
+
+def test_sigterm_retracts_logs_and_exits_130(estimator, env, tmp_path, uninterrupted):
+    out = tmp_path / "t"
+    proc = subprocess.Popen(_args(estimator, out), env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    log = out / "log.jsonl"
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline and proc.poll() is None:
+        if log.is_file() and log.read_text().count('"type":"obs"') >= 2:
+            proc.send_signal(signal.SIGTERM)
+            break
+        time.sleep(0.01)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    assert "interrupted; probe retracted" in err
+    last = _records(out)[-1]
+    assert last["type"] == "event" and last["kind"] == "KeyboardInterrupt"

@@ -16,11 +16,14 @@ to it unless clamping changed it) and the scored quality; a dropped frame scores
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
 import shutil
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -140,6 +143,34 @@ def _check_header(logged: dict, header: dict, path) -> None:
                              f"resume with the same settings, or start a new run with another --out")
 
 
+def _retract_after(robot, err: BaseException) -> None:
+    """Retract after ``err`` (a robot that raised has already retracted: once more is harmless);
+    a failing retract is reported, the original error is what propagates."""
+    try:
+        robot.retract()
+    except Exception as again:
+        print(f"jaxus scan: retract after {type(err).__name__} failed too: {again}", file=sys.stderr)
+
+
+@contextlib.contextmanager
+def _signals_deferred():
+    """Hold SIGINT and SIGTERM for the duration; yields the list of signals that arrived (the caller
+    acts on them afterwards). A no-op outside the main thread, where Python delivers no signals."""
+    pending: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield pending
+        return
+    sigs = (signal.SIGINT, signal.SIGTERM)
+    previous = {s: signal.getsignal(s) for s in sigs}
+    for s in sigs:
+        signal.signal(s, lambda signum, frame: pending.append(signum))
+    try:
+        yield pending
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
 def _write_image(path: Path, image: np.ndarray) -> None:
     """PNG (8-bit) written to a temporary file, fsync'ed and renamed: never a half-written image."""
     import cv2
@@ -207,35 +238,48 @@ def run_scan(robot, bo_: OnlineBO, scorer: Callable, out, *, seed: int = 0, resu
     best = max((r for r in records if math.isfinite(_quality(r))), key=_quality, default=None)
     n_total = bo_.config.n_total
     for step in range(len(records), n_total):
-        t0 = time.perf_counter()
-        pose, state_next = bo_.propose(state)
-        t1 = time.perf_counter()
-        try:
-            obs = robot.move(pose)
-        except (Exception, KeyboardInterrupt) as err:
+        def event(err, step=step, pose=None):
             runlog.append(log_path, {"type": "event", "kind": type(err).__name__, "step": step,
                                      "pose_proposed": pose, "message": str(err), "time": time.time()})
+
+        pose = None
+        try:
+            t0 = time.perf_counter()
+            pose, state_next = bo_.propose(state)
+            t1 = time.perf_counter()
+            obs = robot.move(pose)
+            t2 = time.perf_counter()
+            quality = float(scorer(obs.image, obs)) if obs.image is not None else float("nan")
+            t3 = time.perf_counter()
+        except (Exception, KeyboardInterrupt) as err:
+            event(err, pose=pose)
+            _retract_after(robot, err)
             raise
-        t2 = time.perf_counter()
-        quality = float(scorer(obs.image, obs)) if obs.image is not None else float("nan")
-        t3 = time.perf_counter()
-        image_rel = None
-        if save_images and obs.image is not None:
-            image_rel = f"{IMAGE_DIR}/{step:04d}.png"
-            _write_image(out / image_rel, obs.image)
-        rec = {"type": "obs", "step": step, "phase": "design" if step < bo_.config.n_init else "bo",
-               "pose_proposed": pose, "pose_sent": obs.pose_sent, "pose_achieved": obs.pose_achieved,
-               "force": obs.force, "wrench": obs.wrench, "quality": quality, "image": image_rel,
-               "t_command": obs.t_command, "t_observed": obs.t_observed, "info": obs.info,
-               "ms": {"propose": 1e3 * (t1 - t0), "move": 1e3 * (t2 - t1), "score": 1e3 * (t3 - t2)}}
-        t4 = time.perf_counter()
-        runlog.append(log_path, rec)
-        state = bo_.update(state_next, obs.pose_sent, quality)
-        jax.block_until_ready(state.count)
-        t5 = time.perf_counter()
+        # the image, the log line and the update are not interrupted halfway: a Ctrl-C or SIGTERM
+        # that arrives here takes effect once the observation is on disk
+        with _signals_deferred() as pending:
+            image_rel = None
+            if save_images and obs.image is not None:
+                image_rel = f"{IMAGE_DIR}/{step:04d}.png"
+                _write_image(out / image_rel, obs.image)
+            rec = {"type": "obs", "step": step, "phase": "design" if step < bo_.config.n_init else "bo",
+                   "pose_proposed": pose, "pose_sent": obs.pose_sent, "pose_achieved": obs.pose_achieved,
+                   "force": obs.force, "wrench": obs.wrench, "quality": quality, "image": image_rel,
+                   "t_command": obs.t_command, "t_observed": obs.t_observed, "info": obs.info,
+                   "ms": {"propose": 1e3 * (t1 - t0), "move": 1e3 * (t2 - t1), "score": 1e3 * (t3 - t2)}}
+            t4 = time.perf_counter()
+            runlog.append(log_path, rec)
+            state = bo_.update(state_next, obs.pose_sent, quality)
+            jax.block_until_ready(state.count)
+            t5 = time.perf_counter()
         rec["ms"]["log+update"] = 1e3 * (t5 - t4)  # in memory only: the logged line is already on disk
         rec = runlog.jsonable(rec)
         records.append(rec)
+        if pending:
+            err = KeyboardInterrupt(f"signal {pending[0]} after step {step}")
+            event(err, step=step + 1)
+            robot.retract()
+            raise err
         if math.isfinite(quality) and (best is None or quality > _quality(best)):
             best = rec
         best_q = "–" if best is None else f"{_quality(best):.3f}"
