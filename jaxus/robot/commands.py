@@ -115,6 +115,8 @@ def _build(args):
     # the BO searches the box the safety gate allows (region A unless narrowed)
     config = bo.BOConfig(n_steps=args.steps, n_init=args.init, kernel=args.kernel,
                          deep_kernel_params=dk, low=limits.low, high=limits.high)
+    # the BO compiles before the robot connects: nothing heavy runs while a real robot waits
+    bo_ = OnlineBO(config)
     t0 = time.perf_counter()
     if args.robot == "sim":
         from jaxus.phantom import PHANTOMS, ScanConfig
@@ -148,7 +150,6 @@ def _build(args):
     try:
         scorer, score_s = scoring.make_scorer(args.feedback, est_dir, f_min=f_min, image_shape=image_shape,
                                               expectation=args.expectation)
-        bo_ = OnlineBO(config)
     except BaseException:
         robot.close()
         raise
