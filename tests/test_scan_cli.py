@@ -117,6 +117,9 @@ def test_sigkill_at_a_random_step_then_resume_gives_the_same_log(uninterrupted, 
 def test_bad_input_is_one_line_and_exit_2(estimator, tmp_path, capsys):
     from jaxus.cli import main
 
+    bad_toml = tmp_path / "sawyer.toml"
+    bad_toml.write_text("[ros]\nbogus = 1\n[scan_frame]\nposition = [0, 0, 0]\n"
+                        "quaternion_xyzw = [0, 0, 0, 1]\n")
     cases = [
         (["--feedback", "qc", "--estimator", str(estimator)], "cannot give qc"),
         (["--feedback", "qs"], "needs --estimator"),
@@ -125,9 +128,14 @@ def test_bad_input_is_one_line_and_exit_2(estimator, tmp_path, capsys):
         (["--feedback", "gt", "--max-step", "1,2"], "--max-step needs 6"),
         (["--feedback", "gt", "--max-force", "25"], "max_force must be in (0, 20]"),
         (["--feedback", "gt", "--phantom", "P9"], "allowed ['P0', 'P1', 'P2']"),
+        (["--feedback", "gt", "--robot", "sawyer", "--robot-config", str(bad_toml)],
+         "--feedback gt (the simulator's ground truth) needs --robot sim"),
+        (["--feedback", "qs", "--estimator", str(estimator), "--robot", "sawyer"], "needs --robot-config"),
+        (["--feedback", "qs", "--estimator", str(estimator), "--robot", "sawyer", "--robot-config",
+          str(bad_toml)], "[ros]: unknown key(s) ['bogus']"),
     ]
     for extra, message in cases:
-        code = main(["scan", "--robot", "sim", "--out", str(tmp_path / "x")] + extra)
+        code = main(["scan", "--robot", "sim", "--out", str(tmp_path / "x")] + extra)  # a later --robot wins
         err = capsys.readouterr().err
         assert code == 2 and message in err, (extra, err)
         assert len(err.strip().splitlines()) == 1 and err.startswith("jaxus scan: ")

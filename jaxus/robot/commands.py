@@ -92,6 +92,19 @@ def _build(args):
     if args.feedback == "gt" and args.robot != "sim":
         raise ValueError("--feedback gt (the simulator's ground truth) needs --robot sim")
     limits = _limits(args)
+    if args.robot == "sim":
+        from jaxus.phantom import PHANTOMS
+
+        if args.phantom not in PHANTOMS:
+            raise ValueError(f"--phantom {args.phantom!r}: allowed {sorted(PHANTOMS)}")
+        if args.image_size is not None and args.image_size < 8:
+            raise ValueError(f"--image-size must be >= 8 pixels, got {args.image_size}")
+    elif args.robot_config is None:
+        raise ValueError("--robot sawyer needs --robot-config FILE (see docs/robot.md)")
+    else:
+        from jaxus.robot.sawyer import load_config
+
+        load_config(args.robot_config)  # a bad key or value is refused before any compile
     header = {"robot": args.robot, "feedback": args.feedback, "expectation": args.expectation,
               "limits": {"low": limits.low, "high": limits.high, "max_force": limits.max_force,
                          "max_step": limits.max_step, "clamp": limits.clamp}}
@@ -122,8 +135,6 @@ def _build(args):
         from jaxus.phantom import PHANTOMS, ScanConfig
         from jaxus.robot.sim import SimRobot
 
-        if args.phantom not in PHANTOMS:
-            raise ValueError(f"--phantom {args.phantom!r}: allowed {sorted(PHANTOMS)}")
         size = args.image_size
         if size is None and est_dir is not None:
             size = int(est_meta["config"]["input"]["size"])
@@ -136,8 +147,6 @@ def _build(args):
         header.update(phantom=args.phantom, image_size=size, sim_force_noise=args.sim_force_noise)
         image_shape = (size, size)
     else:
-        if args.robot_config is None:
-            raise ValueError("--robot sawyer needs --robot-config FILE (see docs/robot.md)")
         from jaxus.robot.sawyer import SawyerRobot
 
         f_min = 0.0 if args.f_min is None else args.f_min
@@ -161,6 +170,7 @@ def _terminate(signum, frame):
 
 
 def _scan(args) -> int:
+    from jaxus.robot.images import ImageSourceError
     from jaxus.robot.online import run_scan
     from jaxus.robot.protocol import RobotError
     from jaxus.robot.runlog import RunLogError
@@ -171,6 +181,9 @@ def _scan(args) -> int:
     except (ValueError, FileNotFoundError, RunLogError) as e:
         print(f"jaxus scan: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except (RobotError, ImageSourceError) as e:  # could not connect: nothing has moved
+        print(f"jaxus scan: cannot start the robot: {e}", file=sys.stderr)
+        return EXIT_ROBOT_FAULT
     print("compiled before the first move (s): " + ", ".join(f"{k} {v:.1f}" for k, v in compile_s.items()),
           file=sys.stderr)
     status = (lambda line: None) if args.quiet else None
