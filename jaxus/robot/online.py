@@ -318,7 +318,8 @@ def write_report(out, records: list[dict], best: dict | None) -> Path:
              f"- evaluations with q > 0.8: {int(np.sum(q > 0.8))}"]
     if best is not None:
         lines += [f"- best quality: {_quality(best):.4f} at evaluation {best['step'] + 1}",
-                  f"- best pose [x, y, f_z, roll, pitch, yaw]: {best['pose_sent']}",
+                  "- best pose [x, y, f_z, roll, pitch, yaw]: "
+                  f"{[round(float(v), 6) for v in best['pose_sent']]} (m, m, N, rad, rad, rad)",
                   f"- measured force there: {best['force']:.3f} N"]
         if best.get("image"):
             shutil.copyfile(out / best["image"], out / "best.png")
