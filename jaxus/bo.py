@@ -8,7 +8,7 @@ unit cube of region A, evaluate the objective at the chosen pose, append it to t
     state = init(key, config)                  # empty buffers + the initial design
     pose, state = propose(state, config)       # next pose in SI units (design first, then EI)
     state = update(state, pose, quality)       # append one observation
-    trace = run(key, objective, config)        # the whole run: design (vmapped) + lax.scan(step)
+    trace = run(key, objective, config)        # the whole run: one lax.scan (design, then BO)
 
 ``run`` works under ``jax.jit(jax.vmap(lambda k: run(k, objective, config)))``: a study of hundreds
 of runs is one compiled call. On a real robot the host loop calls jit-compiled ``propose`` and
@@ -268,10 +268,13 @@ def step(
 
 
 def run(key: jax.Array, objective: Callable[[jax.Array], jax.Array], config: BOConfig) -> Trace:
-    """A whole BO run: the initial design evaluated one pose at a time (``lax.map``), then
-    ``lax.scan`` over ``n_steps`` BO steps.
+    """A whole BO run: one ``lax.scan`` over the ``n_total`` evaluations, the initial design's
+    ``n_init`` poses first, then the BO steps.
 
-    The design is mapped, not vmapped, so that when many runs are vmapped the objective sees one
+    The objective appears once in the program (one scan body), so it is traced and compiled once.
+    The step index selects the pose by ``lax.cond`` (design point or :func:`acquire`); the index
+    is the scan counter, unbatched under ``jax.vmap(run)``, so the branch stays a real branch and
+    the design steps do not pay for a refit. When many runs are vmapped, the objective sees one
     batch of size (runs) at a time in the design as in the steps: a vmapped design would put
     n_init × runs images through the in-loop IQEs at once (a U-Net at 224² on 3000 images needs
     more memory than an H100 has).
@@ -287,18 +290,18 @@ def run(key: jax.Array, objective: Callable[[jax.Array], jax.Array], config: BOC
     dtype = _dtype(config)
     state = init(key, config)
     design_poses = space.from_unit(state.design, config.box).astype(dtype)
-    q0 = jax.lax.map(objective, design_poses).astype(dtype)
-    state = jax.lax.fori_loop(
-        0, config.n_init, lambda i, s: update(s, design_poses[i], q0[i], config), state
-    )
+    n_init = config.n_init
 
-    def scan_step(s, _):
-        pose, s = acquire(s, config)
+    def scan_step(s, i):
+        pose, s = jax.lax.cond(
+            i < n_init, lambda s: (design_poses[jnp.minimum(i, n_init - 1)], s),
+            lambda s: acquire(s, config), s)
         q = jnp.asarray(objective(pose), dtype)
         return update(s, pose, q, config), (pose, q, s.params)
 
-    state, (poses, qs, params) = jax.lax.scan(scan_step, state, None, length=config.n_steps)
-    return finish(state, design_poses, q0, poses, qs, params, config)
+    state, (poses, qs, params) = jax.lax.scan(scan_step, state, jnp.arange(config.n_total))
+    params = jax.tree.map(lambda a: a[n_init:], params)  # the design steps fit nothing
+    return finish(state, design_poses, qs[:n_init], poses[n_init:], qs[n_init:], params, config)
 
 
 def finish(state: BOState, design_poses: jax.Array, design_q: jax.Array, poses: jax.Array,

@@ -114,19 +114,26 @@ def make_closed_loop(scan_config: ScanConfig, bo_config: bo.BOConfig, kernel: st
 
         states = over(lambda dk, k: bo.init(k, plain))(dk_params, keys)
         design = space.from_unit(states.design, plain.box).astype(dtype)  # (F, P, R, n_init, d)
-        # one design point at a time for all runs (a vmapped design would put n_init × runs
-        # images through the IQEs at once; see bo.run)
-        q0 = jax.lax.map(evaluate, jnp.moveaxis(design, 3, 0))  # (n_init, F, P, R)
         update = over(lambda dk, s, p, q: bo.update(s, p, q, plain))
-        states = jax.lax.fori_loop(
-            0, plain.n_init, lambda i, s: update(dk_params, s, design[:, :, :, i], q0[i]), states)
+        n_init = plain.n_init
 
-        def step(states, _):
-            poses, states = over(lambda dk, s: bo.acquire(s, config(dk)))(dk_params, states)
+        def step(states, i):
+            # evaluation i: the design point i for i < n_init, else the EI pose. The predicate
+            # depends on the scan counter only (unbatched), so this stays a real branch: the design
+            # steps skip the refit. One scan body = the objective traced and compiled once (one
+            # design point at a time for all runs, like the BO steps: a vmapped design would put
+            # n_init × runs images through the IQEs at once).
+            poses, states = jax.lax.cond(
+                i < n_init,
+                lambda s: (design[:, :, :, jnp.minimum(i, n_init - 1)], s),
+                lambda s: over(lambda dk, s: bo.acquire(s, config(dk)))(dk_params, s),
+                states)
             q = evaluate(poses)
             return update(dk_params, states, poses, q), (poses, q, states.params)
 
-        states, (poses, qs, params) = jax.lax.scan(step, states, None, length=plain.n_steps)
+        states, (poses, qs, params) = jax.lax.scan(step, states, jnp.arange(plain.n_total))
+        q0, qs, poses = qs[:n_init], qs[n_init:], poses[n_init:]
+        params = jax.tree.map(lambda a: a[n_init:], params)  # the design steps fit nothing
 
         def steps_last(a):  # (T, F, P, R, ...) -> (F, P, R, T, ...)
             return jnp.moveaxis(a, 0, 3)
