@@ -1,9 +1,14 @@
 """Benchmark the paper-size closed loop: pose → MJX settle → 224² image → ResNet50+SSoP
 and U-Net (width 64) → GP/EI, 5 + 50 steps per run, vmapped over feedbacks × phantoms × runs, as
 `jaxus study --preset paper` runs it — with randomly initialised estimators and φ_D (the time does
-not depend on the weights). Prints compile and run time separately.
+not depend on the weights). Prints the compile (trace, lower, XLA compile) and the run time
+separately, and persistent-cache hits/misses (the cache is on unless ``--no-compile-cache``).
 
     python experiments/bench_closed_loop.py --runs 10 --kernel deep     # 2 × 3 × 10 = 60 runs
+    python experiments/bench_closed_loop.py --runs 10 --cold-warm       # cold, then warm start
+
+``--cold-warm`` runs the benchmark twice, each in a fresh process, on one new empty cache
+directory: the first compiles from scratch, the second is a user's second run.
 
 ``--preset quick`` times the quick preset's loop instead (32-px images, tiny estimators, its EI
 maximiser), e.g. on a CPU: ``--preset quick --runs 5 --settle dynamic`` against the default
@@ -14,10 +19,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 
 import jax
 import jax.numpy as jnp
+from coldwarm import add_cache_args, cold_warm, emit, setup_cache, timed_compile
 
 from jaxus import deep_kernel
 from jaxus.iqe_flax import estimator
@@ -39,7 +46,20 @@ def main(argv=None):
                     help="MJX settle: the root search (default) or the preset's time steps")
     ap.add_argument("--repeats", type=int, default=2, help="timed runs after the compile")
     ap.add_argument("--out")
+    add_cache_args(ap)
     args = ap.parse_args(argv)
+    if args.cold_warm:
+        res = cold_warm(__file__, sys.argv[1:] if argv is None else list(argv))
+        c, w = res["cold"], res["warm"]
+        print(f"cold compile {c['compile']['total_s']:.1f} s | warm start "
+              f"{w['compile']['total_s']:.1f} s (trace {w['compile']['trace_s']:.1f} + lower "
+              f"{w['compile']['lower_s']:.1f} + cached XLA {w['compile']['compile_s']:.1f}) | run "
+              f"{min(c['run_s']):.2f} s", flush=True)
+        if args.out:
+            with open(args.out, "w") as f:
+                json.dump(res, f, indent=2)
+        return
+    cache_dir = setup_cache(args)
     cfg = study_config.preset(args.preset, n_steps=args.steps, settle=args.settle)
     models = {}
     for name, kind in (("qc", "classifier-ssop"), ("qs", "unet")):
@@ -56,10 +76,11 @@ def main(argv=None):
     keys = jax.random.split(jax.random.PRNGKey(0), F * P * R).reshape(F, P, R, -1)
     study = make_closed_loop(pipeline.scan_config(cfg), pipeline.bo_config(cfg), args.kernel, mc,
                              ms)
-    t0 = time.perf_counter()
-    compiled = jax.jit(study).lower(keys, phantoms, variables, dk_params).compile()
-    t1 = time.perf_counter()
-    print(f"compile {t1 - t0:.1f} s", flush=True)
+    compiled, ct = timed_compile(study, keys, phantoms, variables, dk_params)
+    print(f"compile {ct['total_s']:.1f} s (trace {ct['trace_s']:.1f}, lower {ct['lower_s']:.1f}, "
+          f"XLA {ct['compile_s']:.1f}; StableHLO {ct['stablehlo_chars'] / 1e6:.2f} M chars; "
+          f"persistent cache {cache_dir}: {ct['cache_hits']} hits, {ct['cache_misses']} misses)",
+          flush=True)
     times = []
     for _ in range(args.repeats):
         t2 = time.perf_counter()
@@ -68,9 +89,9 @@ def main(argv=None):
     res = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "kernel": args.kernel,
            "preset": args.preset, "runs": F * P * R, "steps": args.steps,
            "dtype": mc.config.dtype, "settle": args.settle,
-           "compile_s": t1 - t0, "run_s": times,
+           "compile_s": ct["total_s"], "compile": ct, "cache_dir": cache_dir, "run_s": times,
            "finite": bool(jnp.all(jnp.isfinite(tr.qualities)))}
-    print(json.dumps(res), flush=True)
+    emit(res)
     if args.out:
         with open(args.out, "w") as f:
             json.dump(res, f, indent=2)

@@ -15,7 +15,26 @@ def build_parser() -> argparse.ArgumentParser:
     _add_simulate_dataset(sub)
     _add_iqe(sub)
     _add_study(sub)
+    for command in sub.choices.values():  # every command compiles: all share the cache flags
+        _add_compile_cache_args(command)
     return parser
+
+
+def _add_compile_cache_args(p) -> None:
+    p.add_argument("--compile-cache", metavar="DIR", default=None,
+                   help="persistent XLA compilation cache (default: $JAXUS_COMPILE_CACHE, else "
+                        "$XDG_CACHE_HOME/jaxus/xla or ~/.cache/jaxus/xla): a rerun with the same "
+                        "shapes and settings skips the XLA compile")
+    p.add_argument("--no-compile-cache", action="store_true",
+                   help="compile everything from scratch (neither read nor write the cache)")
+
+
+def _enable_compile_cache(args) -> None:
+    if getattr(args, "no_compile_cache", False):
+        return
+    from jaxus import compile_cache
+
+    compile_cache.enable(getattr(args, "compile_cache", None))
 
 
 def _add_demo(sub) -> None:
@@ -47,7 +66,7 @@ def _run_demo(args) -> int:
     import jax
     import numpy as np
 
-    from jaxus import bo, deep_kernel, objectives, space
+    from jaxus import bo, compile_cache, deep_kernel, objectives, space
 
     kernels = [k.strip() for k in args.kernels.split(",") if k.strip()]
     bad = sorted(set(kernels) - {"rbf", "deep"})
@@ -70,9 +89,11 @@ def _run_demo(args) -> int:
         else:
             kcfg = cfg
         study = jax.jit(jax.vmap(lambda k, c=kcfg: bo.run(k, objectives.hartmann6_quality, c)))
+        hits = compile_cache.stats()["hits"]
         t0 = time.perf_counter()
         compiled = study.lower(keys).compile()
         t1 = time.perf_counter()
+        warm = compile_cache.stats()["hits"] > hits
         trace = jax.block_until_ready(compiled(keys))
         t2 = time.perf_counter()
         best = np.asarray(trace.best_so_far[:, -1])
@@ -82,10 +103,12 @@ def _run_demo(args) -> int:
             "final_best_sd": float(best.std()),
             "samples_above_0.8_mean": float(hqr.mean()),
             "compile_s": round(t1 - t0, 2),
+            "compile_warm": warm,
             "run_s": round(t2 - t1, 2),
         }
+        start = "warm start (cached XLA executable)" if warm else "cold compile"
         print(f"{kernel:>5}: final best {best.mean():.3f} ± {best.std():.3f}, q>0.8 samples/run "
-              f"{hqr.mean():.1f}  (compile {t1 - t0:.1f} s, {args.runs} runs in {t2 - t1:.1f} s)")
+              f"{hqr.mean():.1f}  ({start} {t1 - t0:.1f} s, {args.runs} runs in {t2 - t1:.1f} s)")
     rand = jax.vmap(lambda k: jax.vmap(objectives.hartmann6_quality)(space.uniform(k, cfg.n_total)))(
         jax.random.split(k_rand, max(args.runs, 100))
     )
@@ -197,6 +220,10 @@ def _run_study(args) -> int:
     for s, r in result.items():
         print(f"  {s:>8}: {r['seconds']:7.1f}{'  (cached)' if r['cached'] else ''}")
     summary = json.loads(open(f"{args.out}/summary.json").read())
+    from jaxus.study.report import timing_lines
+
+    for line in timing_lines(summary.get("bo_timing", {})):
+        print(f"  {line}")
     for fb, e in summary["feedbacks"].items():
         pct = e["pct_more_hqr_dk_vs_rbf"]
         pct = "n/a" if pct is None else f"{pct:.1f}%"
@@ -208,6 +235,7 @@ def _run_study(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    _enable_compile_cache(args)
     return int(args.func(args) or 0)
 
 

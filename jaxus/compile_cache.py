@@ -71,7 +71,6 @@ def enable(path: str | os.PathLike | None = None) -> Path | None:
     """
     import jax
 
-    global _listening
     d = resolve(path)
     if d is None:
         disable()
@@ -80,9 +79,7 @@ def enable(path: str | os.PathLike | None = None) -> Path | None:
     jax.config.update("jax_compilation_cache_dir", str(d))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    if not _listening:
-        jax.monitoring.register_event_listener(_on_event)
-        _listening = True
+    _listen()
     _reset_jax_cache()
     return d
 
@@ -106,8 +103,21 @@ def _reset_jax_cache() -> None:
         pass
 
 
+def _listen() -> None:
+    global _listening
+    with _lock:
+        if _listening:
+            return
+        _listening = True
+    import jax
+
+    jax.monitoring.register_event_listener(_on_event)
+
+
 def stats() -> dict:
-    """Persistent-cache ``{"hits", "misses"}`` counted in this process since the first
-    :func:`enable` (JAX's monitoring events; each compiled program is one hit or one miss)."""
+    """Persistent-cache ``{"hits", "misses"}`` counted in this process since the first call of
+    :func:`enable` or :func:`stats` (JAX's monitoring events; each compile that consults the
+    cache is one hit or one miss)."""
+    _listen()
     with _lock:
         return dict(_counts)

@@ -258,11 +258,23 @@ def stage_dk(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None:
     np.savez(d / "curves.npz", **curves)
 
 
+_CACHE_WORDS = {"hit": "warm start: cached XLA executable", "miss": "cold: compiled and cached",
+                "off": "cold: persistent cache off"}
+
+
+def _cache_outcome(before: dict, after: dict) -> str:
+    """"hit" / "miss" of the persistent compilation cache between two ``compile_cache.stats()``,
+    "off" when it was not consulted (``--no-compile-cache``)."""
+    if after["hits"] > before["hits"]:
+        return "hit"
+    return "miss" if after["misses"] > before["misses"] else "off"
+
+
 def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None:
     """All BO runs: one compiled program per kernel, vmapped over feedbacks × phantoms × runs."""
     from tqdm import tqdm
 
-    from jaxus import deep_kernel
+    from jaxus import compile_cache, deep_kernel
     from jaxus.phantom import PHANTOMS, stack_phantoms
     from jaxus.study.loop import make_closed_loop, make_ground_truth
 
@@ -279,14 +291,20 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None:
         base = make_closed_loop(sc, bc, kernel, mc, ms, config.qc_expectation,
                                 feedbacks=config.feedbacks)
 
+        hits = compile_cache.stats()
         t0 = time.perf_counter()
-        compiled = jax.jit(base).lower(keys, phantoms, variables, dk_params).compile()
+        lowered = jax.jit(base).trace(keys, phantoms, variables, dk_params).lower()
         t1 = time.perf_counter()
-        tr = jax.block_until_ready(compiled(keys, phantoms, variables, dk_params))
+        compiled = lowered.compile()
         t2 = time.perf_counter()
-        timing[kernel] = {"compile_s": t1 - t0, "run_s": t2 - t1, "runs": F * P * R}
-        log(f"bo {kernel}: compile {t1 - t0:.1f} s, {F * P * R} runs × {config.n_steps} steps "
-            f"in {t2 - t1:.1f} s")
+        tr = jax.block_until_ready(compiled(keys, phantoms, variables, dk_params))
+        t3 = time.perf_counter()
+        cache = _cache_outcome(hits, compile_cache.stats())
+        timing[kernel] = {"compile_s": t2 - t0, "trace_lower_s": t1 - t0, "xla_compile_s": t2 - t1,
+                          "compile_cache": cache, "run_s": t3 - t2, "runs": F * P * R}
+        log(f"bo {kernel}: compile {t2 - t0:.1f} s (trace+lower {t1 - t0:.1f} s, XLA "
+            f"{t2 - t1:.1f} s, {_CACHE_WORDS[cache]}), {F * P * R} runs × {config.n_steps} steps "
+            f"in {t3 - t2:.1f} s")
         traces[kernel] = tr
     # ground truth of every evaluated pose (one more compiled program)
     poses = np.stack([np.asarray(traces[k].poses) for k in config.kernels])  # (K, F, P, R, T, 6)

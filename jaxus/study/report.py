@@ -249,6 +249,25 @@ def plot_dk(path: Path, dkdata: dict, curves: dict, feedbacks) -> None:
     plt.close(fig)
 
 
+def timing_lines(bo_timing: dict) -> list[str]:
+    """One line per kernel of the BO stage's ``timing.json``: compile (cold, or warm from the
+    persistent cache) and run time side by side; older timing files lack the split."""
+    words = {"hit": "warm start (cached XLA executable)", "miss": "cold compile",
+             "off": "cold compile (cache off)"}
+    lines = []
+    for kernel, t in bo_timing.items():
+        if not isinstance(t, dict):
+            continue
+        kind = words.get(t.get("compile_cache"), "compile")
+        split = (f" = trace+lower {t['trace_lower_s']:.1f} + XLA {t['xla_compile_s']:.1f}"
+                 if "xla_compile_s" in t else "")
+        lines.append(f"bo {kernel}: {kind} {t['compile_s']:.1f} s{split}; {t['runs']} runs in "
+                     f"{t['run_s']:.1f} s")
+    if "ground_truth_s" in bo_timing:
+        lines.append(f"ground-truth re-scan (compile + run): {bo_timing['ground_truth_s']:.1f} s")
+    return lines
+
+
 def write_report(d: Path, config, bo_dir: Path, dkdata_dir: Path | None, dk_dir: Path | None,
                  timing: dict | None = None) -> dict:
     """Write summary.json, summary.csv, report.md, fig*.png, traces.npz and config.json into d."""
@@ -283,7 +302,9 @@ def write_report(d: Path, config, bo_dir: Path, dkdata_dir: Path | None, dk_dir:
           f"{config.runs} runs per cell, {config.n_init} initial + {config.n_steps} BO steps, "
           f"{config.image_size}×{config.image_size} images.", "",
           "## Headline numbers", "", _headline(summary), "", "## Per cell", "", _table(summary), "",
-          "## Figures", ""] + [f"![{f}]({f})" for f in figs] + [
+          "## Timing (BO stage)", ""] + [f"- {line}" for line in timing_lines(
+              summary.get("bo_timing", {}))] + [
+          "", "## Figures", ""] + [f"![{f}]({f})" for f in figs] + [
           "", "## Definitions", "", summary["definitions"], ""]
     (d / "report.md").write_text("\n".join(md))
     return summary

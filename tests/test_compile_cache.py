@@ -1,0 +1,126 @@
+"""The persistent compilation cache (issue 14): a rerun with the same shapes and static settings
+loads the cached executable; a changed static setting or shape compiles anew, so the cache can
+never hand back the program of another config. Hits and misses are JAX's own monitoring events
+(counted by ``compile_cache.stats``); ``jax.clear_caches()`` drops the in-memory executables so
+each compile below has to go to the disk cache, as a fresh process would."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxus import bo, cli, compile_cache, space
+
+
+@pytest.fixture
+def cache(tmp_path):
+    d = compile_cache.enable(tmp_path / "xla")
+    yield d
+    compile_cache.disable()
+
+
+def _compile(fn, *args):
+    """(compiled, cache hits, cache misses) of a fresh ``jax.jit(fn)`` compile."""
+    jax.clear_caches()
+    before = compile_cache.stats()
+    compiled = jax.jit(fn).lower(*args).compile()
+    after = compile_cache.stats()
+    return compiled, after["hits"] - before["hits"], after["misses"] - before["misses"]
+
+
+@dataclasses.dataclass(frozen=True)
+class _Config:
+    n: int
+    scale: float
+
+
+def _program(cfg: _Config):
+    """x ← scale · sin(x), ``n`` times (both fields static: baked into the program)."""
+    return lambda x: jax.lax.fori_loop(0, cfg.n, lambda _, v: cfg.scale * jnp.sin(v), x)
+
+
+def _reference(cfg: _Config, x):
+    x = np.asarray(x, np.float64)
+    for _ in range(cfg.n):
+        x = cfg.scale * np.sin(x)
+    return x
+
+
+def test_same_program_hits_changed_static_config_or_shape_misses(cache):
+    x = jnp.linspace(0.1, 1.0, 4)
+    a = _Config(3, 0.5)
+    fn, hits, misses = _compile(_program(a), x)
+    assert (hits, misses) == (0, 1)
+    assert any(cache.iterdir())  # the executable was written
+    np.testing.assert_allclose(fn(x), _reference(a, x), rtol=1e-6)
+
+    # a second "process": same static config and shapes, other traced values -> cached executable
+    y = jnp.linspace(-2.0, 2.0, 4)
+    fn, hits, misses = _compile(_program(_Config(3, 0.5)), y)
+    assert (hits, misses) == (1, 0)
+    np.testing.assert_allclose(fn(y), _reference(a, y), rtol=1e-6)
+
+    # any changed static setting is another program: compiled anew, and computes its own result
+    for changed in (_Config(3, 0.25), _Config(4, 0.5)):
+        fn, hits, misses = _compile(_program(changed), y)
+        assert (hits, misses) == (0, 1), changed
+        np.testing.assert_allclose(fn(y), _reference(changed, y), rtol=1e-6)
+    # a changed shape too
+    z = jnp.linspace(0.1, 1.0, 5)
+    fn, hits, misses = _compile(_program(a), z)
+    assert (hits, misses) == (0, 1)
+    np.testing.assert_allclose(fn(z), _reference(a, z), rtol=1e-6)
+
+
+def test_bo_config_fields_are_in_the_key(cache):
+    """The real thing at tiny size: ``bo.acquire`` under two BOConfigs that differ only in one
+    float (ξ, a constant inside the program) must not share an executable."""
+    cfg = bo.BOConfig(n_steps=2, n_init=3, n_candidates=16, n_starts=1, ascent_steps=2)
+    state = bo.init(jax.random.PRNGKey(0), cfg)
+    poses = space.latin_hypercube(jax.random.PRNGKey(1), 4)
+    for i, q in enumerate((0.1, 0.5, 0.2, 0.9)):
+        state = bo.update(state, poses[i], q, cfg)
+
+    def acquire(c):
+        return lambda s: bo.acquire(s, c)[0]
+
+    cold, hits, misses = _compile(acquire(cfg), state)
+    assert (hits, misses) == (0, 1)
+    warm, hits, misses = _compile(acquire(dataclasses.replace(cfg)), state)
+    assert (hits, misses) == (1, 0)
+    np.testing.assert_array_equal(np.asarray(warm(state)), np.asarray(cold(state)))
+    other = dataclasses.replace(cfg, xi=0.3)
+    _, hits, misses = _compile(acquire(other), state)
+    assert (hits, misses) == (0, 1)
+
+
+def test_resolve_env_and_defaults(monkeypatch, tmp_path):
+    monkeypatch.delenv(compile_cache.ENV, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert compile_cache.resolve() == tmp_path / "jaxus" / "xla"
+    monkeypatch.setenv(compile_cache.ENV, str(tmp_path / "mine"))
+    assert compile_cache.resolve() == tmp_path / "mine"
+    assert compile_cache.resolve(tmp_path / "flag") == tmp_path / "flag"  # a flag beats the env
+    monkeypatch.setenv(compile_cache.ENV, "off")
+    assert compile_cache.resolve() is None
+    assert compile_cache.enable() is None
+    assert jax.config.jax_compilation_cache_dir is None
+
+
+@pytest.mark.parametrize("command", [["demo"], ["study", "--out", "x"], ["train-iqe"]])
+def test_every_command_takes_the_cache_flags(command):
+    parser = cli.build_parser()
+    try:
+        args = parser.parse_args(command + ["--no-compile-cache"])
+    except SystemExit:  # a command with other required arguments: just check the flag exists
+        sub = parser._subparsers._group_actions[0].choices[command[0]]
+        assert "--no-compile-cache" in sub._option_string_actions
+        assert "--compile-cache" in sub._option_string_actions
+        return
+    assert args.no_compile_cache
+    args = parser.parse_args(command + ["--compile-cache", "/tmp/somewhere"])
+    assert args.compile_cache == "/tmp/somewhere" and not args.no_compile_cache
