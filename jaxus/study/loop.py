@@ -66,10 +66,20 @@ def make_objective(scan_config: ScanConfig, qc_model, qs_model, expectation: boo
 
 def _over_cells(fn):
     """``fn(dk, *args)`` vmapped over (F, P, R): ``dk`` has a leading F axis (one φ_D per
-    feedback, shared by its runs; or None); every leaf of ``args`` has leading (F, P, R) axes."""
+    feedback, shared by its runs; or None); every leaf of ``args`` has leading (F, P, R) axes.
+
+    Two vmap levels (F, then the P × R runs of a row flattened), not three: every vmap level
+    re-batches the whole traced body, so fewer levels trace faster; the per-run computation is the
+    same."""
     per_run = jax.vmap(lambda dk, args: fn(dk, *args), in_axes=(None, 0))
-    cells = jax.vmap(jax.vmap(per_run, in_axes=(None, 0)), in_axes=(0, 0))
-    return lambda dk, *args: cells(dk, args)
+    rows = jax.vmap(per_run, in_axes=(0, 0))
+
+    def cells(dk, *args):
+        F, P, R = jax.tree.leaves(args)[0].shape[:3]
+        flat = jax.tree.map(lambda a: a.reshape((F, P * R) + a.shape[3:]), args)
+        return jax.tree.map(lambda a: a.reshape((F, P, R) + a.shape[2:]), rows(dk, flat))
+
+    return cells
 
 
 def make_closed_loop(scan_config: ScanConfig, bo_config: bo.BOConfig, kernel: str, qc_model,
@@ -101,15 +111,19 @@ def make_closed_loop(scan_config: ScanConfig, bo_config: bo.BOConfig, kernel: st
         over = _over_cells
         if kernel == "rbf":
             dk_params = None
-        scan_all = jax.vmap(  # (F, P, R) poses of (P,) phantoms
-            jax.vmap(jax.vmap(scan_fn, in_axes=(None, 0, None)), in_axes=(0, 0, None)),
-            in_axes=(None, 0, None))
-        scores = [jax.vmap(jax.vmap(_score(fb, qc_model, qs_model, variables, expectation)))
+        # (P,) phantoms × (P, F·R) poses: two vmap levels, not three (each level re-batches the
+        # whole simulator, the biggest traced function); the phantom-only work stays per phantom
+        scan_cells = jax.vmap(jax.vmap(scan_fn, in_axes=(None, 0, None)), in_axes=(0, 0, None))
+        scores = [jax.vmap(_score(fb, qc_model, qs_model, variables, expectation))
                   for fb in feedbacks]
 
         def evaluate(poses):  # (F, P, R, d) -> (F, P, R)
-            s = scan_all(phantoms, poses, scan_config)
-            q = jnp.stack([score(s.image[f]) for f, score in enumerate(scores)])
+            F, P, R = poses.shape[:3]
+            by_phantom = jnp.moveaxis(poses, 1, 0).reshape(P, F * R, -1)
+            s = scan_cells(phantoms, by_phantom, scan_config)
+            s = jax.tree.map(lambda a: jnp.moveaxis(a.reshape((P, F, R) + a.shape[2:]), 0, 1), s)
+            q = jnp.stack([score(s.image[f].reshape((P * R,) + s.image.shape[3:])).reshape(P, R)
+                           for f, score in enumerate(scores)])
             return qc_with_force(q, s.force, phantoms.min_force[None, :, None]).astype(dtype)
 
         states = over(lambda dk, k: bo.init(k, plain))(dk_params, keys)
