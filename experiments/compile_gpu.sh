@@ -10,9 +10,9 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$out/machine.txt" 2>&1
 python3 -c "import jax; print(jax.__version__, jax.devices())" >> "$out/machine.txt" 2>&1
 quiet() { grep -v -i -E "warp|^\*+$|slow_operation|Very slow compile|^$"; }
-timeout 200 python3 experiments/bench_closed_loop.py --runs 10 --kernel deep --repeats 2 \
+timeout 180 python3 experiments/bench_closed_loop.py --runs 10 --kernel deep --repeats 2 \
   --cold-warm --out "$out/new_coldwarm.json" 2>&1 | quiet | tee "$out/new.log"
 if [ -d .old14 ]; then
-  timeout 150 python3 .old14/oldrun.py experiments/bench_closed_loop.py --runs 10 --kernel deep \
+  timeout 110 python3 .old14/oldrun.py experiments/bench_closed_loop.py --runs 10 --kernel deep \
     --repeats 2 --no-compile-cache --out "$out/old_cold.json" 2>&1 | quiet | tee "$out/old.log"
 fi
