@@ -44,7 +44,8 @@ def main(argv=None):
                     help="IQE compute dtype (default: the preset's; paper: bfloat16)")
     ap.add_argument("--settle", default="equilibrium", choices=["equilibrium", "dynamic"],
                     help="MJX settle: the root search (default) or the preset's time steps")
-    ap.add_argument("--repeats", type=int, default=2, help="timed runs after the compile")
+    ap.add_argument("--repeats", type=int, default=2,
+                    help="timed runs after the compile (0: time the compile only)")
     ap.add_argument("--out")
     add_cache_args(ap)
     args = ap.parse_args(argv)
@@ -54,7 +55,7 @@ def main(argv=None):
         print(f"cold compile {c['compile']['total_s']:.1f} s | warm start "
               f"{w['compile']['total_s']:.1f} s (trace {w['compile']['trace_s']:.1f} + lower "
               f"{w['compile']['lower_s']:.1f} + cached XLA {w['compile']['compile_s']:.1f}) | run "
-              f"{min(c['run_s']):.2f} s", flush=True)
+              f"{min(c['run_s'] + w['run_s'], default=float('nan')):.2f} s", flush=True)
         if args.out:
             with open(args.out, "w") as f:
                 json.dump(res, f, indent=2)
@@ -81,7 +82,7 @@ def main(argv=None):
           f"XLA {ct['compile_s']:.1f}; StableHLO {ct['stablehlo_chars'] / 1e6:.2f} M chars; "
           f"persistent cache {cache_dir}: {ct['cache_hits']} hits, {ct['cache_misses']} misses)",
           flush=True)
-    times = []
+    times, tr = [], None
     for _ in range(args.repeats):
         t2 = time.perf_counter()
         tr = jax.block_until_ready(compiled(keys, phantoms, variables, dk_params))
@@ -90,7 +91,7 @@ def main(argv=None):
            "preset": args.preset, "runs": F * P * R, "steps": args.steps,
            "dtype": mc.config.dtype, "settle": args.settle,
            "compile_s": ct["total_s"], "compile": ct, "cache_dir": cache_dir, "run_s": times,
-           "finite": bool(jnp.all(jnp.isfinite(tr.qualities)))}
+           "finite": None if tr is None else bool(jnp.all(jnp.isfinite(tr.qualities)))}
     emit(res)
     if args.out:
         with open(args.out, "w") as f:
