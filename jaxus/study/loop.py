@@ -12,7 +12,9 @@ with feedback f's estimator only — each image goes through one network, not bo
 vmapped update. The Deep Kernel's φ_D parameters (one set per feedback, trained on that feedback's
 scores) are traced arguments. The RBF kernel (6-D poses) and the Deep Kernel (1-D φ_D) have
 different GP feature maps, so each kernel is its own program: two compiles for the whole study
-(plus one for the ground-truth re-scan).
+(plus one for the ground-truth re-scan). Like ``bo.run``, the program is one ``lax.scan`` over the
+5 + 50 evaluations (design points first, chosen by ``lax.cond`` on the step index), so the
+simulator and the estimators are traced and compiled once, not twice.
 
 The estimator inside the loop is the trained network (never the ground truth); q is forced to 0
 below the phantom's contact minimum (``qc_with_force``). The ground truth of every evaluated pose
