@@ -5,6 +5,11 @@ final best-so-far against random search with the same budget, and the latency of
 (refit + EI maximisation) with 55 observations in the buffer.
 
     python experiments/bench_bo.py --runs 60 1000 --steps 50
+    python experiments/bench_bo.py --runs 60 --cold-warm    # cold compile, then warm start
+
+The persistent compilation cache is on (``--no-compile-cache`` to compile from scratch); every
+compile line says whether it was a cache hit. ``--cold-warm`` runs the benchmark twice in fresh
+processes on one new cache directory and prints cold compile, warm start and run side by side.
 """
 
 from __future__ import annotations
@@ -13,19 +18,19 @@ import argparse
 import dataclasses
 import json
 import platform
+import sys
 import time
 
 import jax
 import numpy as np
+from coldwarm import add_cache_args, cold_warm, emit, setup_cache, timed_compile
 
 from jaxus import bo, objectives, space
 
 
 def _time(fn, *args, repeats=3):
-    """(compile seconds, median run seconds) of a jitted fn."""
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - t0
+    """(compile timing dict, median run seconds, output) of a jitted fn."""
+    compiled, compile_s = timed_compile(fn, *args)
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -44,7 +49,8 @@ def bench_runs(runs: int, cfg: bo.BOConfig, repeats: int) -> dict:
     return {
         "runs": runs,
         "steps": cfg.n_steps,
-        "compile_s": round(compile_s, 3),
+        "compile_s": compile_s["total_s"],
+        "compile": compile_s,
         "run_s": round(run_s, 4),
         "runs_per_s": round(runs / run_s, 2),
         "bo_final_best_mean": float(np.mean(trace.best_so_far[:, -1])),
@@ -62,7 +68,8 @@ def bench_propose(cfg: bo.BOConfig, n_obs: int, repeats: int) -> dict:
     for i in range(n_obs):
         state = bo.update(state, poses[i], q[i], cfg)
     compile_s, run_s, _ = _time(lambda s: bo.propose(s, cfg), state, repeats=max(repeats, 10))
-    return {"n_obs": n_obs, "compile_s": round(compile_s, 3), "propose_ms": round(1e3 * run_s, 2)}
+    return {"n_obs": n_obs, "compile_s": compile_s["total_s"], "compile": compile_s,
+            "propose_ms": round(1e3 * run_s, 2)}
 
 
 def main(argv=None):
@@ -72,7 +79,19 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--propose-obs", type=int, default=55, help="0 to skip the latency benchmark")
     ap.add_argument("--out", help="write the results as JSON here")
+    add_cache_args(ap)
     args = ap.parse_args(argv)
+    if args.cold_warm:
+        res = cold_warm(__file__, sys.argv[1:] if argv is None else list(argv))
+        for c, w in zip(res["cold"]["results"], res["warm"]["results"], strict=True):
+            print(f"{c['runs']:5d} runs: cold compile {c['compile_s']:.1f} s | warm start "
+                  f"{w['compile_s']:.1f} s ({w['compile']['cache_hits']} cache hits) | run "
+                  f"{c['run_s']:.3f} s / {w['run_s']:.3f} s", flush=True)
+        if args.out:
+            with open(args.out, "w") as f:
+                json.dump(res, f, indent=2)
+        return
+    cache_dir = setup_cache(args)
 
     cfg = bo.BOConfig(n_steps=args.steps)
     info = {
@@ -82,22 +101,25 @@ def main(argv=None):
         "python": platform.python_version(),
         "config": {k: str(v) for k, v in dataclasses.asdict(cfg).items()},
         "results": [],
+        "compile_cache": cache_dir,
     }
     print(f"# {info['device']} ({info['backend']}), jax {info['jax']}", flush=True)
     if args.propose_obs:
         r = bench_propose(cfg, args.propose_obs, args.repeats)
         info["propose"] = r
         print(f"propose with {r['n_obs']} observations: {r['propose_ms']} ms "
-              f"(compile {r['compile_s']} s)", flush=True)
+              f"(compile {r['compile_s']} s, cache hits {r['compile']['cache_hits']})", flush=True)
     for runs in args.runs:
         r = bench_runs(runs, cfg, args.repeats)
         info["results"].append(r)
         print(
             f"{runs:5d} runs x {r['steps']} steps: run {r['run_s']:.3f} s "
-            f"({r['runs_per_s']:.1f} runs/s), compile {r['compile_s']:.1f} s; final best "
+            f"({r['runs_per_s']:.1f} runs/s), compile {r['compile_s']:.1f} s (cache hits "
+            f"{r['compile']['cache_hits']}); final best "
             f"BO {r['bo_final_best_mean']:.3f} vs random {r['random_final_best_mean']:.3f}",
             flush=True,
         )
+    emit(info)
     if args.out:
         with open(args.out, "w") as f:
             json.dump(info, f, indent=2)

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One device call for issue 14: the paper-size closed loop (60 DK runs), cold compile then warm
-# start (two fresh processes, one new cache directory), then the pre-issue-14 code's cold compile
-# (if .old14/ holds a copy of it) for the old-vs-new ratio on the same machine.
+# start (two fresh processes, one new cache directory). For an old-vs-new ratio, run the same
+# benchmark with --no-compile-cache from a checkout of the older commit in the same call.
 # Usage on the device machine, from the repository root: bash experiments/compile_gpu.sh "$OUT"
 set -u
 out=${1:?output dir}
@@ -12,7 +12,3 @@ python3 -c "import jax; print(jax.__version__, jax.devices())" >> "$out/machine.
 quiet() { grep -v -i -E "warp|^\*+$|slow_operation|Very slow compile|^$"; }
 timeout 180 python3 experiments/bench_closed_loop.py --runs 10 --kernel deep --repeats 2 \
   --cold-warm --out "$out/new_coldwarm.json" 2>&1 | quiet | tee "$out/new.log"
-if [ -d .old14 ]; then
-  timeout 110 python3 .old14/oldrun.py experiments/bench_closed_loop.py --runs 10 --kernel deep \
-    --repeats 2 --no-compile-cache --out "$out/old_cold.json" 2>&1 | quiet | tee "$out/old.log"
-fi
