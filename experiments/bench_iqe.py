@@ -18,6 +18,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+from coldwarm import add_cache_args, setup_cache
 
 from jaxus.iqe_flax.estimator import build_model, default_config, init_variables
 from jaxus.iqe_flax.resnet import ClassifierConfig
@@ -70,7 +71,9 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--unet-width", type=int, default=64, help="U-Net first-level filters")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
+    add_cache_args(ap, cold_warm=False)
     args = ap.parse_args(argv)
+    setup_cache(args)
     results = []
     for kind in args.models.split(","):
         for dtype in args.dtypes.split(","):

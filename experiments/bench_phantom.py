@@ -19,6 +19,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from coldwarm import add_cache_args, setup_cache
 
 from jaxus import space
 from jaxus.phantom import PHANTOMS, ScanConfig, scan_batch
@@ -39,7 +40,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--chunk", type=int, default=0, help="lax.map block size (0: all at once)")
     ap.add_argument("--out", help="write results as JSON here")
+    add_cache_args(ap, cold_warm=False)
     args = ap.parse_args(argv)
+    setup_cache(args)
 
     cfg = ScanConfig(image_size=(args.size, args.size), settle=args.settle,
                      physics_steps=args.steps)

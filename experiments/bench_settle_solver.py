@@ -24,6 +24,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+from coldwarm import add_cache_args, setup_cache
 
 from jaxus import space
 from jaxus.phantom import PHANTOMS, contact
@@ -105,7 +106,9 @@ def main(argv=None):
     ap.add_argument("--sweep", choices=["method", "solver", "steps"], default="method")
     ap.add_argument("--n", type=int, default=256, help="poses per phantom")
     ap.add_argument("--out")
+    add_cache_args(ap, cold_warm=False)
     args = ap.parse_args(argv)
+    setup_cache(args)
     poses = space.latin_hypercube(jax.random.PRNGKey(1), args.n)
     sweep = {"method": sweep_method, "solver": sweep_solver, "steps": sweep_steps}[args.sweep]
     rows = sweep(poses, args.n)

@@ -24,22 +24,28 @@ import jax
 MARK = "COLDWARM_JSON "
 
 
-def add_cache_args(ap) -> None:
+def add_cache_args(ap, cold_warm: bool = True) -> None:
     ap.add_argument("--compile-cache", metavar="DIR", default=None,
                     help="persistent XLA cache directory (default: $JAXUS_COMPILE_CACHE, else "
                          "~/.cache/jaxus/xla)")
     ap.add_argument("--no-compile-cache", action="store_true", help="compile from scratch")
+    if not cold_warm:
+        return
     ap.add_argument("--cold-warm", action="store_true",
                     help="run this benchmark twice in fresh processes on a new empty cache "
                          "directory and print cold compile, warm start and run time side by side")
 
 
 def setup_cache(args) -> str | None:
+    """Enable the persistent cache per the flags; prints and returns its directory (or None)."""
     if args.no_compile_cache:
+        print("# persistent compilation cache: off", flush=True)
         return None
     from jaxus import compile_cache  # not imported with --no-compile-cache (older checkouts)
 
     d = compile_cache.enable(args.compile_cache)
+    print(f"# persistent compilation cache: {d} (a rerun with the same shapes loads the compiled "
+          "programs; --no-compile-cache for cold compiles)", flush=True)
     return None if d is None else str(d)
 
 
