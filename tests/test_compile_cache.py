@@ -124,3 +124,19 @@ def test_every_command_takes_the_cache_flags(command):
     assert args.no_compile_cache
     args = parser.parse_args(command + ["--compile-cache", "/tmp/somewhere"])
     assert args.compile_cache == "/tmp/somewhere" and not args.no_compile_cache
+
+
+def test_report_timing_lines_say_cold_or_warm():
+    from jaxus.study.report import timing_lines
+
+    lines = timing_lines({
+        "rbf": {"compile_s": 70.0, "trace_lower_s": 64.4, "xla_compile_s": 5.6,
+                "compile_cache": "hit", "run_s": 18.2, "runs": 30},
+        "deep": {"compile_s": 27.2, "run_s": 19.4, "runs": 30},  # a timing.json from before
+        "ground_truth_s": 9.3})
+    assert lines[0] == ("bo rbf: warm start (cached XLA executable) 70.0 s = trace+lower 64.4 + "
+                        "XLA 5.6; 30 runs in 18.2 s")
+    assert lines[1] == "bo deep: compile 27.2 s; 30 runs in 19.4 s"
+    assert lines[2] == "ground-truth re-scan (compile + run): 9.3 s"
+    assert timing_lines({"rbf": {**{"compile_s": 1.0, "run_s": 1.0, "runs": 1},
+                                 "compile_cache": "miss"}})[0].startswith("bo rbf: cold compile")
