@@ -35,9 +35,7 @@ def estimator(tmp_path_factory):
 def env(tmp_path_factory):
     """The subprocesses share a persistent XLA cache: later processes load what the first compiled."""
     e = dict(os.environ)
-    e.update(JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.mktemp("xla")),
-             JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
-             JAX_PLATFORMS="cpu")
+    e.update(JAXUS_COMPILE_CACHE=str(tmp_path_factory.mktemp("xla")), JAX_PLATFORMS="cpu")
     return e
 
 

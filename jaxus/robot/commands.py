@@ -184,8 +184,11 @@ def _scan(args) -> int:
     except (RobotError, ImageSourceError) as e:  # could not connect: nothing has moved
         print(f"jaxus scan: cannot start the robot: {e}", file=sys.stderr)
         return EXIT_ROBOT_FAULT
-    print("compiled before the first move (s): " + ", ".join(f"{k} {v:.1f}" for k, v in compile_s.items()),
-          file=sys.stderr)
+    from jaxus import compile_cache
+
+    cache = compile_cache.stats()
+    print("compiled before the first move (s): " + ", ".join(f"{k} {v:.1f}" for k, v in compile_s.items())
+          + f" (XLA cache: {cache['hits']} hits, {cache['misses']} misses)", file=sys.stderr)
     status = (lambda line: None) if args.quiet else None
     signal.signal(signal.SIGTERM, _terminate)  # `kill PID` retracts the probe like Ctrl-C
     log = Path(args.out) / "log.jsonl"

@@ -12,7 +12,9 @@ with feedback f's estimator only — each image goes through one network, not bo
 vmapped update. The Deep Kernel's φ_D parameters (one set per feedback, trained on that feedback's
 scores) are traced arguments. The RBF kernel (6-D poses) and the Deep Kernel (1-D φ_D) have
 different GP feature maps, so each kernel is its own program: two compiles for the whole study
-(plus one for the ground-truth re-scan).
+(plus one for the ground-truth re-scan). Like ``bo.run``, the program is one ``lax.scan`` over the
+5 + 50 evaluations (design points first, chosen by ``lax.cond`` on the step index), so the
+simulator and the estimators are traced and compiled once, not twice.
 
 The estimator inside the loop is the trained network (never the ground truth); q is forced to 0
 below the phantom's contact minimum (``qc_with_force``). The ground truth of every evaluated pose
@@ -66,10 +68,20 @@ def make_objective(scan_config: ScanConfig, qc_model, qs_model, expectation: boo
 
 def _over_cells(fn):
     """``fn(dk, *args)`` vmapped over (F, P, R): ``dk`` has a leading F axis (one φ_D per
-    feedback, shared by its runs; or None); every leaf of ``args`` has leading (F, P, R) axes."""
+    feedback, shared by its runs; or None); every leaf of ``args`` has leading (F, P, R) axes.
+
+    Two vmap levels (F, then the P × R runs of a row flattened), not three: every vmap level
+    re-batches the whole traced body, so fewer levels trace faster; the per-run computation is the
+    same."""
     per_run = jax.vmap(lambda dk, args: fn(dk, *args), in_axes=(None, 0))
-    cells = jax.vmap(jax.vmap(per_run, in_axes=(None, 0)), in_axes=(0, 0))
-    return lambda dk, *args: cells(dk, args)
+    rows = jax.vmap(per_run, in_axes=(0, 0))
+
+    def cells(dk, *args):
+        F, P, R = jax.tree.leaves(args)[0].shape[:3]
+        flat = jax.tree.map(lambda a: a.reshape((F, P * R) + a.shape[3:]), args)
+        return jax.tree.map(lambda a: a.reshape((F, P, R) + a.shape[2:]), rows(dk, flat))
+
+    return cells
 
 
 def make_closed_loop(scan_config: ScanConfig, bo_config: bo.BOConfig, kernel: str, qc_model,
@@ -101,32 +113,43 @@ def make_closed_loop(scan_config: ScanConfig, bo_config: bo.BOConfig, kernel: st
         over = _over_cells
         if kernel == "rbf":
             dk_params = None
-        scan_all = jax.vmap(  # (F, P, R) poses of (P,) phantoms
-            jax.vmap(jax.vmap(scan_fn, in_axes=(None, 0, None)), in_axes=(0, 0, None)),
-            in_axes=(None, 0, None))
-        scores = [jax.vmap(jax.vmap(_score(fb, qc_model, qs_model, variables, expectation)))
+        # (P,) phantoms × (P, F·R) poses: two vmap levels, not three (each level re-batches the
+        # whole simulator, the biggest traced function); the phantom-only work stays per phantom
+        scan_cells = jax.vmap(jax.vmap(scan_fn, in_axes=(None, 0, None)), in_axes=(0, 0, None))
+        scores = [jax.vmap(_score(fb, qc_model, qs_model, variables, expectation))
                   for fb in feedbacks]
 
         def evaluate(poses):  # (F, P, R, d) -> (F, P, R)
-            s = scan_all(phantoms, poses, scan_config)
-            q = jnp.stack([score(s.image[f]) for f, score in enumerate(scores)])
+            F, P, R = poses.shape[:3]
+            by_phantom = jnp.moveaxis(poses, 1, 0).reshape(P, F * R, -1)
+            s = scan_cells(phantoms, by_phantom, scan_config)
+            s = jax.tree.map(lambda a: jnp.moveaxis(a.reshape((P, F, R) + a.shape[2:]), 0, 1), s)
+            q = jnp.stack([score(s.image[f].reshape((P * R,) + s.image.shape[3:])).reshape(P, R)
+                           for f, score in enumerate(scores)])
             return qc_with_force(q, s.force, phantoms.min_force[None, :, None]).astype(dtype)
 
         states = over(lambda dk, k: bo.init(k, plain))(dk_params, keys)
         design = space.from_unit(states.design, plain.box).astype(dtype)  # (F, P, R, n_init, d)
-        # one design point at a time for all runs (a vmapped design would put n_init × runs
-        # images through the IQEs at once; see bo.run)
-        q0 = jax.lax.map(evaluate, jnp.moveaxis(design, 3, 0))  # (n_init, F, P, R)
         update = over(lambda dk, s, p, q: bo.update(s, p, q, plain))
-        states = jax.lax.fori_loop(
-            0, plain.n_init, lambda i, s: update(dk_params, s, design[:, :, :, i], q0[i]), states)
+        n_init = plain.n_init
 
-        def step(states, _):
-            poses, states = over(lambda dk, s: bo.acquire(s, config(dk)))(dk_params, states)
+        def step(states, i):
+            # evaluation i: the design point i for i < n_init, else the EI pose. The predicate
+            # depends on the scan counter only (unbatched), so this stays a real branch: the design
+            # steps skip the refit. One scan body = the objective traced and compiled once (one
+            # design point at a time for all runs, like the BO steps: a vmapped design would put
+            # n_init × runs images through the IQEs at once).
+            poses, states = jax.lax.cond(
+                i < n_init,
+                lambda s: (design[:, :, :, jnp.minimum(i, n_init - 1)], s),
+                lambda s: over(lambda dk, s: bo.acquire(s, config(dk)))(dk_params, s),
+                states)
             q = evaluate(poses)
             return update(dk_params, states, poses, q), (poses, q, states.params)
 
-        states, (poses, qs, params) = jax.lax.scan(step, states, None, length=plain.n_steps)
+        states, (poses, qs, params) = jax.lax.scan(step, states, jnp.arange(plain.n_total))
+        q0, qs, poses = qs[:n_init], qs[n_init:], poses[n_init:]
+        params = jax.tree.map(lambda a: a[n_init:], params)  # the design steps fit nothing
 
         def steps_last(a):  # (T, F, P, R, ...) -> (F, P, R, T, ...)
             return jnp.moveaxis(a, 0, 3)
