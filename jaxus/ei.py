@@ -1,20 +1,33 @@
-"""Expected Improvement (and its logarithm) and a fixed-cost maximiser over a box.
+"""Acquisition functions behind one interface, and a fixed-cost maximiser over a box.
+
+Every acquisition is a pure, elementwise ``acquisition(mean, std, best, state) -> score`` of the
+posterior mean μ and standard deviation σ of the latent objective, the incumbent q⁺ and an
+:class:`AcqState` (its own constants: the EI margin ξ, the UCB weight β); :data:`ACQUISITIONS`
+names them: ``"ei"`` (the paper's), ``"logei"`` and ``"ucb"``. The underlying functions
+(:func:`expected_improvement`, :func:`log_expected_improvement`, :func:`upper_confidence_bound`)
+keep their plain keyword signatures.
 
 Shape convention: ``mean``, ``std`` and ``best`` broadcast against each other; every function is
 elementwise and pure, so it works under ``jit``/``vmap``/``grad`` in float32 and float64.
+
+σ is the *latent* (noise-free) posterior SD: EI is the expected improvement of the noise-free
+objective over the best *observed* value, the usual choice (BoTorch's analytic EI does the same).
+At σ = 0 every acquisition takes its limit (EI = max(μ − q⁺ − ξ, 0), log-EI its log, UCB = μ).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import optax
 from jax.scipy.special import log_ndtr, ndtr
 
-__all__ = ["expected_improvement", "log_expected_improvement", "maximize"]
+__all__ = ["expected_improvement", "log_expected_improvement", "upper_confidence_bound", "AcqState",
+           "Acquisition", "ACQUISITIONS", "maximize", "maximize_with_fallback"]
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)  # a Python float: keeps the caller's dtype
 _ASYMPTOTIC_BELOW = -10.0  # where the asymptotic series of log h takes over (see _log_h)
@@ -31,7 +44,10 @@ def expected_improvement(mean, std, best, xi=0.1):
 
     This is the standard EI (Jones et al. 1998). The paper's eq. (9) writes σ² where σ belongs (in
     the φ term and in Z); that is dimensionally inconsistent, so the standard formula is used, and
-    ξ enters Z as well as the first term, as in the usual definition with a margin.
+    ξ enters Z as well as the first term, as in the usual definition with a margin. σ is the latent
+    (noise-free) SD, so EI is that of the noise-free objective; at σ = 0 (a point that the GP is
+    certain of) it is the limit max(μ − q⁺ − ξ, 0). In float32 EI underflows to exactly 0 once
+    Z < −13 or so; :func:`log_expected_improvement` does not.
 
     Args:
       mean: posterior mean μ(p) of the latent quality.
@@ -89,6 +105,60 @@ def log_expected_improvement(mean, std, best, xi=0.1):
     return jnp.where(std > 0, log_ei, at_zero_std)
 
 
+def upper_confidence_bound(mean, std, best=None, beta=2.0):
+    """UCB(p) = μ + √β σ (Srinivas et al. 2010, in BoTorch's parametrisation); ``best`` is unused."""
+    del best
+    return mean + jnp.sqrt(jnp.asarray(beta, jnp.result_type(mean, float))) * std
+
+
+class AcqState(NamedTuple):
+    """The constants an acquisition reads (scalars, on the scale of ``mean``).
+
+    Attributes:
+      xi: the EI / log-EI margin ξ.
+      beta: the UCB weight β.
+    """
+
+    xi: jax.Array
+    beta: jax.Array
+
+
+Acquisition = Callable[[jax.Array, jax.Array, jax.Array, AcqState], jax.Array]
+"""``acquisition(mean, std, best, state) -> score``, elementwise."""
+
+ACQUISITIONS: dict[str, Acquisition] = {
+    "ei": lambda mean, std, best, state: expected_improvement(mean, std, best, state.xi),
+    "logei": lambda mean, std, best, state: log_expected_improvement(mean, std, best, state.xi),
+    "ucb": lambda mean, std, best, state: upper_confidence_bound(mean, std, best, state.beta),
+}
+
+
+def _unit_box(low, high):
+    low = jnp.asarray(low)
+    high = jnp.asarray(high)
+    dtype = jnp.result_type(low, high, float)
+    return low.astype(dtype), high.astype(dtype), dtype
+
+
+def _ascend(value_unit, starts, n_steps, learning_rate):
+    """Projected Adam ascent of ``value_unit`` in the unit box from each of ``starts`` (s, d)."""
+    opt = optax.adam(learning_rate)
+    grad_fn = jax.grad(lambda u: -value_unit(u))
+
+    def ascend(u0):
+        def body(_, carry):
+            u, state = carry
+            g = grad_fn(u)
+            g = jnp.where(jnp.isfinite(g), g, 0.0)
+            updates, state = opt.update(g, state, u)
+            return jnp.clip(optax.apply_updates(u, updates), 0.0, 1.0), state
+
+        u, _ = jax.lax.fori_loop(0, n_steps, body, (u0, opt.init(u0)))
+        return u
+
+    return jax.vmap(ascend)(starts)
+
+
 def maximize(
     key: jax.Array,
     acquisition: Callable[[jax.Array], jax.Array],
@@ -112,10 +182,7 @@ def maximize(
     Returns:
       ``(x_best, value_best)``: (d,) and a scalar.
     """
-    low = jnp.asarray(low)
-    high = jnp.asarray(high)
-    dtype = jnp.result_type(low, high, float)
-    low, high = low.astype(dtype), high.astype(dtype)
+    low, high, dtype = _unit_box(low, high)
     width = high - low
     # Uniform rather than Latin-hypercube candidates: LHS needs a sort, which costs seconds of XLA
     # compile time on the CPU and buys little at 512 points in 6-D.
@@ -128,25 +195,56 @@ def maximize(
     cand_values = jax.vmap(value_unit)(cand)
     n_starts = min(n_starts, n_candidates)
     _, top = jax.lax.top_k(cand_values, n_starts)
-    starts = cand[top]
-
-    opt = optax.adam(learning_rate)
-    grad_fn = jax.grad(lambda u: -value_unit(u))
-
-    def ascend(u0):
-        def body(_, carry):
-            u, state = carry
-            g = grad_fn(u)
-            g = jnp.where(jnp.isfinite(g), g, 0.0)
-            updates, state = opt.update(g, state, u)
-            return jnp.clip(optax.apply_updates(u, updates), 0.0, 1.0), state
-
-        u, _ = jax.lax.fori_loop(0, n_steps, body, (u0, opt.init(u0)))
-        return u
-
-    ascended = jax.vmap(ascend)(starts)
+    ascended = _ascend(value_unit, cand[top], n_steps, learning_rate)
     asc_values = jax.vmap(value_unit)(ascended)
     points = jnp.concatenate([cand, ascended])
     values = jnp.concatenate([cand_values, asc_values])
     i = jnp.argmax(values)
     return low + points[i] * width, values[i]
+
+
+def maximize_with_fallback(
+    key: jax.Array,
+    acquisitions: Callable[[jax.Array], tuple[jax.Array, jax.Array]],
+    low: jax.Array,
+    high: jax.Array,
+    n_candidates: int = 512,
+    n_starts: int = 8,
+    n_steps: int = 30,
+    learning_rate: float = 0.05,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """:func:`maximize` of a primary acquisition, or of a fallback where the primary is flat.
+
+    ``acquisitions(x) -> (primary, fallback)`` returns both scores from one posterior evaluation
+    (e.g. EI and log-EI). If no candidate has a finite primary score above zero — EI that is 0
+    (underflowed) or non-finite over every candidate, where :func:`maximize` would return the first
+    candidate, an arbitrary point — the fallback is maximised instead (same candidates, same
+    ascent). When the primary is usable the result is exactly :func:`maximize`'s of the primary.
+
+    Returns:
+      ``(x_best, value_best, fell_back)``: (d,), a scalar (the score that was maximised) and a bool.
+    """
+    low, high, dtype = _unit_box(low, high)
+    width = high - low
+    cand = jax.random.uniform(key, (n_candidates, low.shape[0]), dtype)
+
+    def both_unit(u):
+        p, f = acquisitions(low + u * width)
+        return (jnp.where(jnp.isfinite(p), p, -jnp.inf), jnp.where(jnp.isfinite(f), f, -jnp.inf))
+
+    cand_p, cand_f = jax.vmap(both_unit)(cand)
+    fell_back = ~jnp.any(cand_p > 0)
+
+    def value_unit(u):
+        p, f = both_unit(u)
+        return jnp.where(fell_back, f, p)
+
+    cand_values = jnp.where(fell_back, cand_f, cand_p)
+    n_starts = min(n_starts, n_candidates)
+    _, top = jax.lax.top_k(cand_values, n_starts)
+    ascended = _ascend(value_unit, cand[top], n_steps, learning_rate)
+    asc_values = jax.vmap(value_unit)(ascended)
+    points = jnp.concatenate([cand, ascended])
+    values = jnp.concatenate([cand_values, asc_values])
+    i = jnp.argmax(values)
+    return low + points[i] * width, values[i], fell_back

@@ -1,17 +1,22 @@
 """Gaussian-process regression over masked, fixed-size data buffers (pure, jit- and vmap-safe).
 
-The kernel is the paper's (Raina et al. 2023, eqs. 4-5)
+The covariance is a kernel of :mod:`jaxus.kernels` on (possibly mapped) inputs plus white noise,
 
-    κ(a, b) = σ_r · exp(-‖φ(a) − φ(b)‖² / 2l²) + σ_w · 1[a = b]
+    k(a, b) = κ_θ(φ(a), φ(b)) + σ_w · 1[a = b]
 
-where φ is the identity for the RBF baseline and the Deep-Kernel MLP φ_D for the Deep Kernel: one GP,
-with the feature map passed in as a pure function. σ_r (signal variance), σ_w (noise variance) and
-the length-scale l are stored as natural logs in :class:`GPParams`.
+with κ the paper's isotropic RBF by default (Raina et al. 2023, eqs. 4-5; ARD RBF and Matérn-5/2
+are the ``kernel`` argument) and φ the identity, or the Deep-Kernel MLP φ_D (``features``): one
+GP, with the kernel and the feature map passed in as pure functions. σ_r (signal variance), σ_w
+(noise variance) and the length-scale(s) l are stored as natural logs in :class:`GPParams`.
 
 Observations live in fixed-size buffers (:class:`Data`) with a boolean mask, so that shapes never
 change while BO adds points. Masked-out rows are replaced by rows of the identity (kernel rows and
 columns zeroed, diagonal one, target zero): they contribute exactly nothing to the posterior or to the
 log marginal likelihood, and no NaN stored in them can leak through.
+
+The hyperparameter fit (:func:`fit`) maximises the LML, or the LML plus a log prior (MAP; see
+:func:`log_prior`), with one gradient for every kernel: ∂LML/∂K = ½(ααᵀ − K⁻¹) is formed once and
+pulled back through the Gram matrix by ``jax.vjp`` (``_lml_fast``).
 
 The mean function is zero; standardise targets before calling (``bo.py`` does).
 """
@@ -26,12 +31,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.flatten_util import ravel_pytree
+
+from jaxus import kernels
+from jaxus.kernels import Kernel
 
 __all__ = [
     "GPParams",
     "Data",
     "Features",
+    "Kernel",
     "FitConfig",
+    "PRIORS",
     "init_params",
     "rbf",
     "gram",
@@ -40,6 +51,7 @@ __all__ = [
     "predict",
     "posterior",
     "log_marginal_likelihood",
+    "log_prior",
     "fit",
     "is_degenerate",
     "default_jitter",
@@ -49,9 +61,14 @@ __all__ = [
 Features = Callable[[jax.Array], jax.Array]
 """A pure map from poses (n, d) to kernel inputs (n, k); ``None`` means the identity."""
 
+rbf = kernels.rbf  # the paper's kernel, kept here as ``gp.rbf``
+
 
 class GPParams(NamedTuple):
-    """Natural logs of the kernel hyperparameters l, σ_r and σ_w (scalars or batched)."""
+    """Natural logs of the kernel hyperparameters l, σ_r and σ_w (scalars or batched).
+
+    ``log_lengthscale`` is a scalar for an isotropic kernel or (k,) for an ARD kernel on k inputs
+    (batched: leading axes in front of either)."""
 
     log_lengthscale: jax.Array
     log_signal_var: jax.Array
@@ -76,9 +93,11 @@ class Data(NamedTuple):
         return cls(jnp.zeros((n_max, d), dtype), jnp.zeros((n_max,), dtype), jnp.zeros(n_max, bool))
 
 
-def init_params(lengthscale=0.5, signal_var=1.0, noise_var=0.01, dtype=jnp.float32) -> GPParams:
-    """Hyperparameters from natural values (not logs)."""
-    return GPParams(*(jnp.log(jnp.asarray(v, dtype)) for v in (lengthscale, signal_var, noise_var)))
+def init_params(lengthscale=0.5, signal_var=1.0, noise_var=0.01, dtype=jnp.float32,
+                lengthscale_shape: tuple[int, ...] = ()) -> GPParams:
+    """Hyperparameters from natural values (not logs); ``lengthscale_shape=(k,)`` for ARD."""
+    ls = jnp.broadcast_to(jnp.asarray(lengthscale, dtype), lengthscale_shape)
+    return GPParams(*(jnp.log(jnp.asarray(v, dtype)) for v in (ls, signal_var, noise_var)))
 
 
 def default_jitter(dtype) -> float:
@@ -86,17 +105,9 @@ def default_jitter(dtype) -> float:
     return 1e-6 if jnp.finfo(dtype).bits <= 32 else 1e-10
 
 
-def rbf(params: GPParams, a: jax.Array, b: jax.Array) -> jax.Array:
-    """The noise-free part of κ for two single points a, b of shape (k,): σ_r exp(-‖a−b‖²/2l²)."""
-    if a.ndim != 1 or b.ndim != 1:
-        raise ValueError(f"rbf takes single points of shape (k,), got {a.shape} and {b.shape}")
-    sq = jnp.sum(jnp.square(a - b))
-    return jnp.exp(params.log_signal_var - 0.5 * sq * jnp.exp(-2.0 * params.log_lengthscale))
-
-
-def gram(params: GPParams, xa: jax.Array, xb: jax.Array) -> jax.Array:
-    """Cross-covariance matrix ``K[i, j] = rbf(xa[i], xb[j])``; (n, k), (m, k) -> (n, m)."""
-    return jax.vmap(lambda a: jax.vmap(lambda b: rbf(params, a, b))(xb))(xa)
+def gram(params: GPParams, xa: jax.Array, xb: jax.Array, kernel: Kernel = rbf) -> jax.Array:
+    """Cross-covariance matrix ``K[i, j] = kernel(params, xa[i], xb[j])``; (n, k), (m, k) -> (n, m)."""
+    return kernels.gram(kernel, params, xa, xb)
 
 
 def _features(features: Features | None, x: jax.Array) -> jax.Array:
@@ -155,46 +166,57 @@ class Posterior(NamedTuple):
     mask: jax.Array
 
 
-def _solve_alpha(params: GPParams, data: Data, features: Features | None, jitter):
-    """(chol, alpha, z, y) for the masked K + σ_w I, without forming L⁻¹ (cheap: vector solves)."""
-    dtype = data.y.dtype
+def _noisy_gram(params: GPParams, z: jax.Array, mask: jax.Array, kernel: Kernel, jitter) -> jax.Array:
+    """The masked K + (σ_w + jitter·σ_r) I of kernel inputs z (n, k): masked rows/columns are rows
+    of the identity. Everything that depends on θ or z goes through here (and ``_lml_fast``
+    differentiates exactly this)."""
+    dtype = z.dtype
     jitter = default_jitter(dtype) if jitter is None else jitter
-    mask = data.mask
-    x = jnp.where(mask[:, None], data.x, 0.0)
-    z = _features(features, x)
     pair = mask[:, None] & mask[None, :]
-    k = jnp.where(pair, gram(params, z, z), 0.0)
+    k = jnp.where(pair, gram(params, z, z, kernel), 0.0)
     diag = jnp.exp(params.log_noise_var) + jitter * jnp.exp(params.log_signal_var)
-    k = k + jnp.diag(jnp.where(mask, diag, 1.0).astype(dtype))
-    chol = jnp.linalg.cholesky(k)
-    y = jnp.where(mask, data.y, 0.0)
-    alpha = jax.scipy.linalg.cho_solve((chol, True), y)
-    return chol, alpha, z, y
+    return k + jnp.diag(jnp.where(mask, diag, 1.0).astype(dtype))
+
+
+def _masked_inputs(data: Data, features: Features | None) -> tuple[jax.Array, jax.Array]:
+    """(z, y): kernel inputs φ(x) with masked rows' x replaced by 0 first, targets zero where masked."""
+    x = jnp.where(data.mask[:, None], data.x, 0.0)
+    return _features(features, x), jnp.where(data.mask, data.y, 0.0)
+
+
+def _solve(params, z, y, mask, kernel, jitter):
+    """(chol, alpha) of the masked K + σ_w I (cheap: vector solves, no L⁻¹)."""
+    chol = jnp.linalg.cholesky(_noisy_gram(params, z, mask, kernel, jitter))
+    return chol, jax.scipy.linalg.cho_solve((chol, True), y)
 
 
 def condition(
-    params: GPParams, data: Data, features: Features | None = None, jitter: float | None = None
+    params: GPParams, data: Data, features: Features | None = None, jitter: float | None = None,
+    kernel: Kernel = rbf,
 ) -> Posterior:
     """Factorise the masked Gram matrix of ``data`` once (O(n³)); see :class:`Posterior`.
 
     Masked rows and columns of K are zeroed and their diagonal set to one, and their targets to 0,
     so they have no influence on anything computed from the result.
     """
-    chol, alpha, z, y = _solve_alpha(params, data, features, jitter)
+    z, y = _masked_inputs(data, features)
+    chol, alpha = _solve(params, z, y, data.mask, kernel, jitter)
     return Posterior(params, chol, tri_inv(chol), alpha, z, y, data.mask)
 
 
 def predict(
-    post: Posterior, x_star: jax.Array, features: Features | None = None
+    post: Posterior, x_star: jax.Array, features: Features | None = None, kernel: Kernel = rbf
 ) -> tuple[jax.Array, jax.Array]:
     """Latent mean and variance at ``x_star`` (m, d) from a :class:`Posterior`; see
-    :func:`posterior`. Cost O(m n²) per call."""
+    :func:`posterior`. ``features`` and ``kernel`` must be those given to :func:`condition`.
+    Cost O(m n²) per call."""
     params = post.params
     zs = _features(features, x_star)
-    ks = jnp.where(post.mask[None, :], gram(params, zs, post.z), 0.0)  # (m, n)
+    ks = jnp.where(post.mask[None, :], gram(params, zs, post.z, kernel), 0.0)  # (m, n)
     mean = ks @ post.alpha
     v = post.chol_inv @ ks.T  # (n, m)
-    var = jnp.exp(params.log_signal_var) - jnp.sum(v * v, axis=0)
+    prior_var = jax.vmap(lambda a: kernel(params, a, a))(zs)
+    var = prior_var - jnp.sum(v * v, axis=0)
     return mean, jnp.maximum(var, 0.0)
 
 
@@ -204,10 +226,11 @@ def posterior(
     x_star: jax.Array,
     features: Features | None = None,
     jitter: float | None = None,
+    kernel: Kernel = rbf,
 ) -> tuple[jax.Array, jax.Array]:
     """Zero-mean GP posterior of the latent (noise-free) function at ``x_star``.
 
-        μ(x*) = k*ᵀ (K + σ_w I)⁻¹ y,        v(x*) = σ_r − k*ᵀ (K + σ_w I)⁻¹ k*
+        μ(x*) = k*ᵀ (K + σ_w I)⁻¹ y,        v(x*) = κ(x*, x*) − k*ᵀ (K + σ_w I)⁻¹ k*
 
     Args:
       params: hyperparameters.
@@ -215,32 +238,38 @@ def posterior(
       x_star: (m, d) query inputs.
       features: optional pure map (n, d) -> (n, k) applied to data and queries (φ_D for the DK).
       jitter: diagonal jitter relative to σ_r; ``None`` uses :func:`default_jitter`.
+      kernel: single-point kernel (:mod:`jaxus.kernels`); the paper's isotropic RBF by default.
 
     Returns:
       ``(mean, var)``, each (m,). ``var`` is the latent variance, clipped at 0; the predictive
       variance of a new noisy observation is ``var + exp(params.log_noise_var)``.
     """
-    return predict(condition(params, data, features, jitter), x_star, features)
+    return predict(condition(params, data, features, jitter, kernel), x_star, features, kernel)
+
+
+def _lml_from(chol, alpha, y, mask) -> jax.Array:
+    dtype = y.dtype
+    n = jnp.sum(mask).astype(dtype)
+    quad = jnp.dot(y, alpha)
+    logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol)))
+    return -0.5 * quad - 0.5 * logdet - 0.5 * n * jnp.log(2.0 * jnp.pi).astype(dtype)
 
 
 def log_marginal_likelihood(
-    params: GPParams, data: Data, features: Features | None = None, jitter: float | None = None
+    params: GPParams, data: Data, features: Features | None = None, jitter: float | None = None,
+    kernel: Kernel = rbf,
 ) -> jax.Array:
     """Log marginal likelihood of the observed (unmasked) targets:
 
         log p(y | θ) = −½ yᵀ (K + σ_w I)⁻¹ y − ½ log|K + σ_w I| − (n/2) log 2π,
 
-    with n the number of unmasked rows. Returns a scalar.
+    with n the number of unmasked rows. Returns a scalar. Differentiating this uses plain autodiff
+    through the Cholesky; :func:`fit` uses the same value with the cheaper gradient of
+    ``_lml_fast``.
     """
-    chol, alpha, _, y = _solve_alpha(params, data, features, jitter)
-    return _lml_from(chol, alpha, y, data)
-
-
-def _lml_from(chol, alpha, y, data: Data) -> jax.Array:
-    n = jnp.sum(data.mask).astype(data.y.dtype)
-    quad = jnp.dot(y, alpha)
-    logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol)))
-    return -0.5 * quad - 0.5 * logdet - 0.5 * n * jnp.log(2.0 * jnp.pi).astype(data.y.dtype)
+    z, y = _masked_inputs(data, features)
+    chol, alpha = _solve(params, z, y, data.mask, kernel, jitter)
+    return _lml_from(chol, alpha, y, data.mask)
 
 
 def _zero_cotangent(a):
@@ -249,52 +278,85 @@ def _zero_cotangent(a):
     return jnp.zeros_like(a)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
-def _lml_theta(params: GPParams, data: Data, features, jitter) -> jax.Array:
-    """:func:`log_marginal_likelihood` with a closed-form gradient in the hyperparameters only.
+@functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5))
+def _lml_inputs(params: GPParams, z: jax.Array, y: jax.Array, mask: jax.Array, kernel: Kernel,
+                jitter) -> jax.Array:
+    """The LML of kernel inputs ``z`` (n, k), targets ``y`` (n,) (zero where masked) and ``mask``,
+    with a gradient that any kernel gets for free:
 
-    Reverse-mode autodiff through the Cholesky is slow for these small matrices (notably on the
-    CPU), so ``fit`` uses this: ∂LML/∂θ_j = ½ tr((α αᵀ − K⁻¹) ∂K/∂θ_j) with, for θ in logs,
-    ∂K/∂log σ_r = K_rbf (+ jitter term), ∂K/∂log σ_w = σ_w I, ∂K/∂log l = K_rbf ∘ D²/l².
-    The cotangent returned for ``data`` is zero: do not differentiate this with respect to data.
+        ∂LML/∂K = ½ W,   W = α αᵀ − (K + σ_w I)⁻¹,
+
+    formed once from L⁻¹ and pulled back to θ and z by one ``jax.vjp`` of ``_noisy_gram`` with
+    cotangent ½W (∂LML/∂y = −α). Reverse-mode autodiff through the Cholesky itself is slow for
+    these small matrices, notably on the CPU. Gradients reach a feature map's parameters through z
+    (the Deep Kernel fine-tuned online).
     """
-    return log_marginal_likelihood(params, data, features, jitter)
+    chol, alpha = _solve(params, z, y, mask, kernel, jitter)
+    return _lml_from(chol, alpha, y, mask)
 
 
-def _lml_theta_fwd(params, data, features, jitter):
-    chol, alpha, z, y = _solve_alpha(params, data, features, jitter)
-    return _lml_from(chol, alpha, y, data), (params, chol, alpha, z, data)
+def _lml_inputs_fwd(params, z, y, mask, kernel, jitter):
+    chol, alpha = _solve(params, z, y, mask, kernel, jitter)
+    return _lml_from(chol, alpha, y, mask), (params, z, mask, chol, alpha)
 
 
-def _lml_theta_bwd(features, jitter, res, g):
-    params, chol, alpha, z, data = res
-    dtype = data.y.dtype
-    jitter = default_jitter(dtype) if jitter is None else jitter
-    mask = data.mask
+def _lml_inputs_bwd(kernel, jitter, res, g):
+    params, z, mask, chol, alpha = res
     chol_inv = tri_inv(chol)
     w = jnp.outer(alpha, alpha) - chol_inv.T @ chol_inv
-    pair = mask[:, None] & mask[None, :]
-    sq = jnp.sum(jnp.square(z[:, None, :] - z[None, :, :]), axis=-1)
-    k_rbf = jnp.where(pair, gram(params, z, z), 0.0)
-    w_diag = jnp.where(mask, jnp.diagonal(w), 0.0)
-    signal, noise = jnp.exp(params.log_signal_var), jnp.exp(params.log_noise_var)
-    d_len = 0.5 * jnp.sum(w * k_rbf * sq) * jnp.exp(-2.0 * params.log_lengthscale)
-    d_sig = 0.5 * (jnp.sum(w * k_rbf) + jitter * signal * jnp.sum(w_diag))
-    d_noise = 0.5 * noise * jnp.sum(w_diag)
-    cot = GPParams(g * d_len, g * d_sig, g * d_noise)
-    cot = jax.tree.map(lambda c, p: jnp.broadcast_to(c, jnp.shape(p)).astype(p.dtype), cot, params)
-    return cot, jax.tree.map(_zero_cotangent, data)
+    _, pullback = jax.vjp(lambda p, zz: _noisy_gram(p, zz, mask, kernel, jitter), params, z)
+    d_params, d_z = pullback((0.5 * g) * w)
+    return d_params, d_z, -g * alpha, _zero_cotangent(mask)
 
 
-_lml_theta.defvjp(_lml_theta_fwd, _lml_theta_bwd)
+_lml_inputs.defvjp(_lml_inputs_fwd, _lml_inputs_bwd)
+
+
+def _lml_fast(params: GPParams, data: Data, features: Features | None = None,
+              jitter: float | None = None, kernel: Kernel = rbf) -> jax.Array:
+    """:func:`log_marginal_likelihood` with the gradient of ``_lml_inputs``."""
+    z, y = _masked_inputs(data, features)
+    return _lml_inputs(params, z, y, data.mask, kernel, jitter)
+
+
+PRIORS = ("none", "dim_scaled")
+_SQRT2, _SQRT3 = float(np.sqrt(2.0)), float(np.sqrt(3.0))
+
+
+def _log_normal_logpdf(log_x, loc, scale):
+    """log density of LogNormal(loc, scale) at x = exp(log_x), with respect to x (as GPyTorch)."""
+    return (-log_x - np.log(scale) - 0.5 * np.log(2.0 * np.pi)
+            - 0.5 * jnp.square((log_x - loc) / scale))
+
+
+def log_prior(params: GPParams, dim: int, prior: str = "dim_scaled") -> jax.Array:
+    """Log prior density of the hyperparameters (a scalar; 0 for ``prior="none"``).
+
+    ``"dim_scaled"``: BoTorch's default since 0.12 (Hvarfner et al. 2024, "Vanilla Bayesian
+    optimization performs great in high dimensions"):
+
+        l_j ~ LogNormal(√2 + ½ log dim, √3) for each length-scale,   σ_w ~ LogNormal(−4, 1),
+
+    densities in the natural values (as GPyTorch adds ``prior.log_prob(lengthscale)``), no prior on
+    σ_r. ``dim`` is the number of kernel inputs. An isotropic length-scale gets the prior once.
+    """
+    if prior == "none":
+        return jnp.zeros((), params.log_noise_var.dtype)
+    if prior != "dim_scaled":
+        raise ValueError(f"prior must be one of {PRIORS}, got {prior!r}")
+    loc = _SQRT2 + 0.5 * float(np.log(dim))
+    ls = jnp.sum(_log_normal_logpdf(params.log_lengthscale, loc, _SQRT3))
+    return ls + _log_normal_logpdf(params.log_noise_var, -4.0, 1.0)
 
 
 class FitConfig(NamedTuple):
-    """Bounds (natural values) and budget of the hyperparameter fit.
+    """Bounds (natural values), prior and budget of the hyperparameter fit.
 
     The defaults assume standardised targets and inputs of order one (unit-cube poses, or the
     Deep-Kernel feature): the bounds keep the length-scale from collapsing onto the data and the
-    noise from swallowing the signal.
+    noise from swallowing the signal. A length-scale bound applies to each ARD length-scale; equal
+    lower and upper bounds fix that hyperparameter. ``prior`` is one of :data:`PRIORS` (see
+    :func:`log_prior`): with a prior the fit is a MAP estimate, LML + log prior.
     """
 
     lengthscale: tuple[float, float] = (0.05, 10.0)
@@ -303,35 +365,45 @@ class FitConfig(NamedTuple):
     num_iters: int = 10
     memory_size: int = 5
     max_backtracking_steps: int = 12
+    prior: str = "none"
 
 
 def is_degenerate(params: GPParams, config: FitConfig = FitConfig()) -> jax.Array:
-    """True where a fit looks degenerate: the length-scale at its lower bound (collapsed onto the
+    """True where a fit looks degenerate: a length-scale at its lower bound (collapsed onto the
     data), the noise at its upper bound, or noise variance above signal variance (noise swallowing
-    the signal). Bounds count as hit within 1 %. Works on batched params; ``bo.run`` counts it."""
+    the signal). Bounds count as hit within 1 %. Works on batched params (ARD length-scales: any
+    one at the bound counts); ``bo.run`` counts it."""
     ls, nv = jnp.exp(params.log_lengthscale), jnp.exp(params.log_noise_var)
+    collapsed = ls <= 1.01 * config.lengthscale[0]
+    if collapsed.ndim > jnp.ndim(params.log_signal_var):  # ARD: reduce the length-scale axis
+        collapsed = jnp.any(collapsed, axis=-1)
     return (
-        (ls <= 1.01 * config.lengthscale[0])
+        collapsed
         | (nv >= 0.99 * config.noise_var[1])
         | (params.log_noise_var > params.log_signal_var)
     )
 
 
-def _bounds(cfg: FitConfig, dtype) -> tuple[jax.Array, jax.Array]:
-    lo = jnp.log(jnp.array([cfg.lengthscale[0], cfg.signal_var[0], cfg.noise_var[0]], dtype))
-    hi = jnp.log(jnp.array([cfg.lengthscale[1], cfg.signal_var[1], cfg.noise_var[1]], dtype))
-    return lo, hi
+def _bounds(cfg: FitConfig, params: GPParams, dtype) -> tuple[jax.Array, jax.Array]:
+    """Flat (p,) log-bounds in the layout of ``ravel_pytree(params)``."""
+
+    def flat(i):
+        pairs = (cfg.lengthscale, cfg.signal_var, cfg.noise_var)
+        leaves = [jnp.full(jnp.shape(p), pr[i], dtype) for p, pr in zip(params, pairs, strict=True)]
+        return jnp.log(jnp.concatenate([jnp.ravel(v) for v in leaves]))
+
+    return flat(0), flat(1)
 
 
-def _to_params(u: jax.Array, lo, hi) -> GPParams:
-    """Unconstrained u (3,) -> bounded log-hyperparameters lo + (hi − lo)·sigmoid(u)."""
-    theta = lo + (hi - lo) * jax.nn.sigmoid(u)
-    return GPParams(theta[0], theta[1], theta[2])
+def _to_theta(u: jax.Array, lo, hi) -> jax.Array:
+    """Unconstrained u (p,) -> bounded flat log-hyperparameters lo + (hi − lo)·sigmoid(u)."""
+    return lo + (hi - lo) * jax.nn.sigmoid(u)
 
 
-def _from_params(params: GPParams, lo, hi) -> jax.Array:
-    theta = jnp.stack([params.log_lengthscale, params.log_signal_var, params.log_noise_var])
-    s = jnp.clip((theta - lo) / (hi - lo), 1e-4, 1.0 - 1e-4)
+def _from_theta(theta: jax.Array, lo, hi) -> jax.Array:
+    width = hi - lo
+    s = jnp.where(width > 0, (theta - lo) / jnp.where(width > 0, width, 1.0), 0.5)
+    s = jnp.clip(s, 1e-4, 1.0 - 1e-4)
     return jnp.log(s) - jnp.log1p(-s)
 
 
@@ -379,6 +451,17 @@ def _lbfgs_from(loss: Callable, u0: jax.Array, cfg: FitConfig) -> tuple[jax.Arra
     return u, v
 
 
+def _default_restarts(params: GPParams, dtype) -> GPParams:
+    """A short-length-scale/low-noise and a long-length-scale/high-noise start (leaves (2, ...))."""
+    ls = jnp.log(jnp.array([0.2, 1.0], dtype))
+    return GPParams(
+        jnp.broadcast_to(ls.reshape((2,) + (1,) * jnp.ndim(params.log_lengthscale)),
+                         (2,) + jnp.shape(params.log_lengthscale)),
+        jnp.log(jnp.array([1.0, 1.0], dtype)),
+        jnp.log(jnp.array([1e-3, 0.1], dtype)),
+    )
+
+
 def fit(
     params: GPParams,
     data: Data,
@@ -386,49 +469,57 @@ def fit(
     config: FitConfig = FitConfig(),
     restarts: GPParams | None = None,
     jitter: float | None = None,
+    kernel: Kernel = rbf,
 ) -> GPParams:
-    """Maximise the log marginal likelihood over θ = (log l, log σ_r, log σ_w) with L-BFGS.
+    """Maximise the log marginal likelihood (plus ``log_prior`` if ``config.prior`` is set) over
+    θ = (log l, log σ_r, log σ_w) with L-BFGS; l is a scalar or, for ARD, one per kernel input.
 
     θ is kept inside the box given by ``config`` through θ = lo + (hi − lo)·sigmoid(u), and L-BFGS
     (``optax.lbfgs`` with a bounded backtracking line search) runs for a fixed number of iterations
     on u, so the function has fixed cost and works under ``jit``, ``vmap`` and ``lax.scan``.
     Optimisation starts from ``params`` and from each of ``restarts`` (a :class:`GPParams` whose
     leaves have a leading restart axis; by default a short-length-scale/low-noise and a
-    long-length-scale/high-noise start), all in parallel; the start with the best final LML wins.
-    Non-finite steps are rejected (see ``_lbfgs_from``), and if no start produces a finite LML the
-    (clipped) input ``params`` are returned.
+    long-length-scale/high-noise start), all in parallel; the start with the best final objective
+    wins. Non-finite steps are rejected (see ``_lbfgs_from``), and if no start produces a finite
+    objective the (clipped) input ``params`` are returned. The gradient is ``_lml_fast``'s (any
+    kernel).
 
     Args:
-      params: the starting hyperparameters (e.g. the previous fit, as a warm start).
+      params: the starting hyperparameters (e.g. the previous fit, as a warm start); the shape of
+        ``log_lengthscale`` (scalar or (k,)) is kept.
       data: observations with standardised targets.
       features: optional feature map, as in :func:`posterior`.
-      config: bounds and iteration budget.
-      restarts: extra starting points, leaves of shape (r,).
+      config: bounds, prior and iteration budget.
+      restarts: extra starting points, leaves of shape (r, ...).
+      kernel: single-point kernel, as in :func:`posterior`.
 
     Returns:
-      The fitted :class:`GPParams` (scalars).
+      The fitted :class:`GPParams` (the shapes of ``params``).
     """
     dtype = data.y.dtype
-    lo, hi = _bounds(config, dtype)
+    params = jax.tree.map(lambda p: jnp.asarray(p, dtype), params)
+    _, unravel = ravel_pytree(params)
+    lo, hi = _bounds(config, params, dtype)
     if restarts is None:
-        restarts = GPParams(
-            jnp.log(jnp.array([0.2, 1.0], dtype)),
-            jnp.log(jnp.array([1.0, 1.0], dtype)),
-            jnp.log(jnp.array([1e-3, 0.1], dtype)),
-        )
+        restarts = _default_restarts(params, dtype)
     starts = jax.tree.map(
-        lambda p, r: jnp.concatenate([jnp.reshape(p, (1,)).astype(dtype), r.astype(dtype)]),
+        lambda p, r: jnp.concatenate([p[None], jnp.broadcast_to(r, r.shape[:1] + p.shape)]).astype(dtype),
         params,
         restarts,
     )
+    dim = _features(features, data.x[:1]).shape[1]
 
-    def loss(u):
-        return -_lml_theta(_to_params(u, lo, hi), data, features, jitter)
+    def objective(u):
+        theta = unravel(_to_theta(u, lo, hi))
+        value = _lml_fast(theta, data, features, jitter, kernel)
+        if config.prior != "none":
+            value = value + log_prior(theta, dim, config.prior)
+        return -value
 
-    u0 = jax.vmap(lambda p: _from_params(p, lo, hi))(starts)
-    us, losses = jax.vmap(lambda u: _lbfgs_from(loss, u, config))(u0)
+    u0 = jax.vmap(lambda p: _from_theta(ravel_pytree(p)[0], lo, hi))(starts)
+    us, losses = jax.vmap(lambda u: _lbfgs_from(objective, u, config))(u0)
     best = jnp.argmin(losses)
-    fitted = _to_params(us[best], lo, hi)
+    fitted = unravel(_to_theta(us[best], lo, hi))
     any_ok = jnp.isfinite(losses[best]) & (losses[best] < jnp.finfo(dtype).max / 8)
-    fallback = _to_params(u0[0], lo, hi)
+    fallback = unravel(_to_theta(u0[0], lo, hi))
     return jax.tree.map(lambda a, b: jnp.where(any_ok, a, b), fitted, fallback)

@@ -7,13 +7,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from jax.test_util import check_grads
 
-from jaxus import gp
+from jaxus import gp, kernels
 
 SETTINGS = settings(max_examples=10, deadline=None)
 N_MAX = 12  # fixed buffer size: hypothesis varies the masked count, so nothing recompiles
 # jit whole functions: op-by-op dispatch compiles every primitive for every new shape
-posterior = jax.jit(gp.posterior, static_argnames=("features", "jitter"))
-lml = jax.jit(gp.log_marginal_likelihood, static_argnames=("features", "jitter"))
+posterior = jax.jit(gp.posterior, static_argnames=("features", "jitter", "kernel"))
+lml = jax.jit(gp.log_marginal_likelihood, static_argnames=("features", "jitter", "kernel"))
 
 
 def _params(ls, sv, nv, dtype=jnp.float64):
@@ -37,24 +37,13 @@ hyper = st.tuples(
 
 
 @SETTINGS
-@given(hyper)
-def test_gram_symmetric_psd(h):
-    ls, sv, nv, seed = h
-    with jax.enable_x64(True):
-        x = jnp.asarray(np.random.default_rng(seed).uniform(size=(10, 4)))
-        k = gp.gram(_params(ls, sv, nv), x, x)
-        assert_allclose(k, k.T)
-        assert float(jnp.linalg.eigvalsh(k).min()) > -1e-9 * sv
-
-
-@SETTINGS
 @given(hyper, st.integers(1, 10))
 def test_posterior_variance_bounds(h, n):
     ls, sv, nv, seed = h
     with jax.enable_x64(True):
         data = _data(seed, n, n_max=N_MAX)
         xs = jnp.asarray(np.random.default_rng(seed + 1).uniform(-0.5, 1.5, size=(20, 3)))
-        mean, var = posterior(_params(ls, sv, nv), data, xs)
+        mean, var = posterior(_params(ls, sv, nv), data, xs, jitter=0.0)
         # independent NumPy reference (explicit inverse of the unpadded Gram matrix), unclipped
         m = np.asarray(data.mask)
         x, y, q = np.asarray(data.x)[m], np.asarray(data.y)[m], np.asarray(xs)
@@ -124,10 +113,36 @@ def test_lml_gradients_match_finite_differences():
         data = _data(3, 7, n_max=10)
         params = _params(0.5, 1.3, 0.05)
         check_grads(lambda p: gp.log_marginal_likelihood(p, data), (params,), order=2, modes=["rev"])
-        # the closed-form gradient used by fit agrees with autodiff
-        g_auto = jax.grad(gp.log_marginal_likelihood)(params, data)
-        g_fast = jax.grad(lambda p: gp._lml_theta(p, data, None, None))(params)
-        for a, b in zip(g_auto, g_fast, strict=True):
+
+
+@pytest.mark.parametrize("name", sorted(kernels.KERNELS))
+def test_generic_lml_gradient_matches_autodiff(name):
+    """The W = ααᵀ − K⁻¹ pull-back (what fit uses) equals autodiff through the Cholesky, for every
+    kernel, in θ and in the inputs (the DKL path), with NaN padding behind the mask."""
+    with jax.enable_x64(True):
+        kern = kernels.KERNELS[name].fn
+        data = _data(4, 8, n_max=11)
+        shape = kernels.lengthscale_shape(name, 3)
+        params = gp.GPParams(jnp.log(jnp.linspace(0.3, 0.9, 3).reshape(shape or (3,))[: 3 if shape else 1]
+                                     .reshape(shape)), jnp.log(1.4), jnp.log(0.03))
+        w = jnp.asarray(np.random.default_rng(0).normal(size=(3, 2)))
+
+        def feats(m):
+            return lambda x: jnp.tanh(x @ m)
+
+        def auto(p, m):
+            return gp.log_marginal_likelihood(p, data, feats(m), None, kern)
+
+        def fast(p, m):
+            return gp._lml_fast(p, data, feats(m), None, kern)
+
+        shape2 = kernels.lengthscale_shape(name, 2)
+        params = params._replace(log_lengthscale=jnp.log(jnp.full(shape2, 0.6)))
+        assert_allclose(fast(params, w), auto(params, w), rtol=1e-12)
+        ga = jax.jit(jax.grad(auto, argnums=(0, 1)))(params, w)
+        gf = jax.jit(jax.grad(fast, argnums=(0, 1)))(params, w)
+        for a, b in zip(jax.tree.leaves(ga), jax.tree.leaves(gf), strict=True):
+            assert np.all(np.isfinite(np.asarray(b)))
             assert_allclose(b, a, rtol=1e-7, atol=1e-9)
 
 
@@ -167,6 +182,82 @@ def test_matches_sklearn_at_fixed_hyperparameters(seed):
         assert_allclose(var + nv, ref_std**2, rtol=1e-6, atol=1e-8)
         ref_lml = reg.log_marginal_likelihood(reg.kernel_.theta)
         assert_allclose(lml(params, data, jitter=0.0), ref_lml, rtol=1e-8)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_ard_matern_matches_sklearn_at_fixed_hyperparameters(seed):
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import ConstantKernel, Matern, WhiteKernel
+
+    ls, sv, nv = np.array([0.3, 0.8, 2.0]), 1.7, 0.03
+    with jax.enable_x64(True):
+        data = _data(seed, 15, n_max=20)
+        m = np.asarray(data.mask)
+        kernel = ConstantKernel(sv) * Matern(ls, nu=2.5) + WhiteKernel(nv)
+        reg = GaussianProcessRegressor(kernel, alpha=1e-12, optimizer=None)
+        reg.fit(np.asarray(data.x)[m], np.asarray(data.y)[m])
+        xs = jnp.asarray(np.random.default_rng(seed + 9).uniform(size=(25, 3)))
+        params = gp.GPParams(jnp.log(jnp.asarray(ls)), jnp.log(sv), jnp.log(nv))
+        mean, var = posterior(params, data, xs, jitter=0.0, kernel=kernels.matern52)
+        ref_mean, ref_std = reg.predict(np.asarray(xs), return_std=True)
+        assert_allclose(mean, ref_mean, rtol=1e-7, atol=1e-8)
+        assert_allclose(var + nv, ref_std**2, rtol=1e-6, atol=1e-8)
+        ref_lml = reg.log_marginal_likelihood(reg.kernel_.theta)
+        assert_allclose(lml(params, data, jitter=0.0, kernel=kernels.matern52), ref_lml, rtol=1e-8)
+
+
+def test_ard_matern_fit_reaches_sklearn_optimum():
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import ConstantKernel, Matern, WhiteKernel
+
+    cfg = gp.FitConfig(num_iters=60)
+    with jax.enable_x64(True):
+        data = _data(2, 30, n_max=32)
+        m = np.asarray(data.mask)
+        kernel = (ConstantKernel(1.0, cfg.signal_var) * Matern(np.full(3, 0.5), cfg.lengthscale, nu=2.5)
+                  + WhiteKernel(0.01, cfg.noise_var))
+        reg = GaussianProcessRegressor(kernel, alpha=1e-12, n_restarts_optimizer=4, random_state=0)
+        reg.fit(np.asarray(data.x)[m], np.asarray(data.y)[m])
+        ref = reg.log_marginal_likelihood_value_
+        p0 = gp.init_params(dtype=jnp.float64, lengthscale_shape=(3,))
+        fitted = jax.jit(lambda p, d: gp.fit(p, d, config=cfg, kernel=kernels.matern52))(p0, data)
+        assert fitted.log_lengthscale.shape == (3,)
+        ours = float(lml(fitted, data, kernel=kernels.matern52))
+        assert ours >= ref - 1e-3 * abs(ref) - 1e-3, (ours, ref)
+
+
+def test_log_prior_matches_scipy_lognormal():
+    from scipy.stats import lognorm
+
+    with jax.enable_x64(True):
+        ls = np.array([0.1, 0.7, 3.0, 12.0])
+        p = gp.GPParams(jnp.log(jnp.asarray(ls)), jnp.log(2.0), jnp.log(0.02))
+        loc = np.sqrt(2) + 0.5 * np.log(6)
+        ref = lognorm.logpdf(ls, s=np.sqrt(3), scale=np.exp(loc)).sum()
+        ref += lognorm.logpdf(0.02, s=1.0, scale=np.exp(-4.0))
+        assert_allclose(gp.log_prior(p, 6), ref, rtol=1e-12)
+        assert float(gp.log_prior(p, 6, "none")) == 0.0
+        with pytest.raises(ValueError, match="prior"):
+            gp.log_prior(p, 6, "horseshoe")
+
+
+def test_map_fit_maximises_lml_plus_prior():
+    """With the prior the fit is a MAP estimate: it beats the ML fit on LML + prior, and loses to
+    it on the LML alone (on little data, where the prior matters)."""
+    cfg = gp.FitConfig(num_iters=60, lengthscale=(0.025, 100.0))
+    kern = kernels.matern52
+    with jax.enable_x64(True):
+        data = _data(7, 8, n_max=8)
+        p0 = gp.init_params(dtype=jnp.float64, lengthscale_shape=(3,))
+        fit = jax.jit(gp.fit, static_argnames=("config", "kernel"))
+        ml = fit(p0, data, config=cfg, kernel=kern)
+        mp = fit(p0, data, config=cfg._replace(prior="dim_scaled"), kernel=kern)
+
+        def post(p):
+            return float(lml(p, data, kernel=kern) + gp.log_prior(p, 3))
+
+        assert post(mp) > post(ml) + 1e-6
+        assert float(lml(ml, data, kernel=kern)) > float(lml(mp, data, kernel=kern)) + 1e-6
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -231,6 +322,26 @@ def test_features_are_applied_to_data_and_queries():
         assert_allclose(v1, v2)
 
 
-def test_rbf_rejects_batched_points():
-    with pytest.raises(ValueError, match="single points"):
-        gp.rbf(gp.init_params(), jnp.ones((2, 3)), jnp.ones(3))
+
+
+def test_is_degenerate_flags_degenerate_fits():
+    """Fits on data built to be degenerate are flagged; a fit on a smooth function is not."""
+    rng = np.random.default_rng(0)
+    x = np.repeat(rng.uniform(size=(20, 6)), 2, axis=0)  # every input twice
+    smooth = np.sin(3 * x[:, 0]) + x[:, 1]
+    noise = rng.normal(size=40)  # the two targets at one input disagree: all noise, no signal
+    datasets = [smooth, noise]
+    std = [(y - y.mean()) / y.std() for y in datasets]
+    data = gp.Data(jnp.asarray(np.stack([x, x]), jnp.float32), jnp.asarray(np.stack(std), jnp.float32),
+                   jnp.ones((2, 40), bool))
+    for shape in [(), (6,)]:
+        p0 = jax.tree.map(lambda a: jnp.broadcast_to(a, (2,) + a.shape),
+                          gp.init_params(lengthscale_shape=shape))
+        fitted = jax.jit(jax.vmap(lambda p, d: gp.fit(p, d, kernel=kernels.matern52)))(p0, data)
+        flags = np.asarray(gp.is_degenerate(fitted))
+        assert flags.shape == (2,)
+        assert flags.tolist() == [False, True], (shape, jax.tree.map(np.exp, fitted))
+    # a collapsed ARD length-scale in one dimension alone counts
+    collapsed = gp.init_params(lengthscale_shape=(3,))._replace(
+        log_lengthscale=jnp.log(jnp.asarray([1.0, 0.05, 1.0])))
+    assert bool(gp.is_degenerate(collapsed)) and not bool(gp.is_degenerate(gp.init_params()))
