@@ -67,8 +67,11 @@ def _log_h(z):
     gradients through ``jnp.where``):
       * z ≥ 0: directly, both terms positive.
       * −10 ≤ z < 0: h = φ(z) (1 − t M(t)) with t = −z and the Mills ratio M(t) = Φ(−t)/φ(t)
-        computed as exp(log_ndtr(−t) − log φ(t)); the relative error of 1 − tM is ≈ ε t², fine here.
-      * z < −10: the asymptotic series h ≈ φ(z)/z² (1 − 3/z² + 15/z⁴ − 105/z⁶), error < 1e-5.
+        computed as exp(log_ndtr(−t) − log φ(t)); the relative error of 1 − tM is ≈ ε t²: in
+        float32, measured against a float64 erfcx reference (tests/test_ei.py), up to 5e-4 in
+        log h for −10 ≤ z < −5 and 4e-5 for −5 ≤ z < 0; float64 1e-12.
+      * z < −10: the asymptotic series h ≈ φ(z)/z² (1 − 3/z² + 15/z⁴ − 105/z⁶), error < 1e-5
+        (measured 8e-6 in float64 at z = −10).
     """
     dtype = jnp.result_type(z, float)
     z = jnp.asarray(z, dtype)
