@@ -4,6 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from jaxus import bo, deep_kernel, gp, objectives, space
 
@@ -24,9 +26,20 @@ def test_trace_shapes_and_bounds(hartmann_traces):
     n = SMALL.n_total
     assert tr.poses.shape == (RUNS, n, 6) and tr.qualities.shape == (RUNS, n)
     assert bool(jnp.all(space.contains(tr.poses)))
-    np.testing.assert_allclose(tr.best_so_far, jax.lax.cummax(tr.qualities, axis=1))
+    # best-so-far against a plain loop over the recorded qualities
+    q = np.asarray(tr.qualities, np.float64)
+    ref = np.full_like(q, -np.inf)
+    for r in range(RUNS):
+        best = -np.inf
+        for t in range(n):
+            best = max(best, q[r, t]) if np.isfinite(q[r, t]) else best
+            ref[r, t] = best
+    np.testing.assert_array_equal(np.asarray(tr.best_so_far, np.float64), ref)
     assert tr.params.log_lengthscale.shape == (RUNS, SMALL.n_steps)
-    assert np.all(np.asarray(tr.n_degenerate_fits) <= SMALL.n_steps)
+    # the degenerate-fit count is the predicate applied to the recorded fits
+    np.testing.assert_array_equal(np.asarray(tr.n_degenerate_fits),
+                                  np.asarray(gp.is_degenerate(tr.params)).sum(1))
+    assert tr.n_ei_fallbacks.shape == (RUNS,)
     # the recorded qualities are the objective at the recorded poses
     again = jax.vmap(jax.vmap(objectives.hartmann6_quality))(tr.poses)
     np.testing.assert_allclose(again, tr.qualities, rtol=1e-5)
@@ -46,10 +59,14 @@ def test_bo_beats_random_search(hartmann_traces):
 
 
 def test_same_key_same_trace(hartmann_traces):
+    """A run's trace is a function of its key alone: the same keys in reversed batch order give
+    each run's trace bit for bit (hidden state or leakage between vmapped runs would break this),
+    and different keys give different traces."""
     keys, run, tr = hartmann_traces
-    again = run(keys)
-    np.testing.assert_array_equal(np.asarray(again.poses), np.asarray(tr.poses))
-    np.testing.assert_array_equal(np.asarray(again.qualities), np.asarray(tr.qualities))
+    again = run(keys[::-1])
+    np.testing.assert_array_equal(np.asarray(again.poses)[::-1], np.asarray(tr.poses))
+    np.testing.assert_array_equal(np.asarray(again.qualities)[::-1], np.asarray(tr.qualities))
+    assert not np.array_equal(np.asarray(tr.poses[0]), np.asarray(tr.poses[1]))
 
 
 def test_vmapped_run_equals_single_run(hartmann_traces):
@@ -124,12 +141,134 @@ def test_update_masks_and_counts():
 
 
 def test_config_errors_are_clear():
-    with pytest.raises(ValueError, match="kernel"):
-        bo.BOConfig(kernel="matern")
+    with pytest.raises(ValueError, match="kernel must be one of"):
+        bo.BOConfig(kernel="periodic")
     with pytest.raises(ValueError, match="deep_kernel_params"):
         bo.BOConfig(kernel="deep")
+    with pytest.raises(ValueError, match="deep_kernel_params"):
+        bo.BOConfig(kernel="dkl")
     with pytest.raises(ValueError, match="acquisition"):
-        bo.BOConfig(acquisition="ucb")
+        bo.BOConfig(acquisition="pi")
+    with pytest.raises(ValueError, match="method"):
+        bo.BOConfig(method="cma")
+    with pytest.raises(ValueError, match="prior"):
+        bo.BOConfig(fit=gp.FitConfig(prior="horseshoe"))
+    with pytest.raises(ValueError, match="unknown method"):
+        bo.method_config("cmaes")
+
+
+def test_config_equality_and_hash_see_deep_kernel_params():
+    """Configs with different φ_D values differ (a cache keyed on them must not hit); equal values
+    in different arrays are equal."""
+    p1 = deep_kernel.init(jax.random.PRNGKey(0), (4,))
+    p2 = deep_kernel.init(jax.random.PRNGKey(1), (4,))
+    p1_copy = jax.tree.map(lambda a: jnp.array(np.asarray(a)), p1)
+    c1, c2, c1b = (bo.BOConfig(kernel="deep", deep_kernel_params=p) for p in (p1, p2, p1_copy))
+    assert c1 != c2 and hash(c1) != hash(c2)
+    assert c1 == c1b and hash(c1) == hash(c1b)
+    assert len({c1, c2, c1b}) == 2
+    assert bo.BOConfig() == bo.BOConfig() and bo.BOConfig() != c1
+
+
+def test_bo_invariant_to_an_affine_rescaling_of_the_quality():
+    """The GP sees standardised qualities and ξ is on the quality scale, so a·q + b (a > 0) with
+    ξ → a·ξ proposes the same poses (float64: up to rounding)."""
+    with jax.enable_x64(True):
+        cfg = dataclasses.replace(SMALL, n_steps=4, dtype="float64")
+        a, b = 37.5, -12.25
+        scaled = dataclasses.replace(cfg, xi=a * cfg.xi)
+
+        def both(key):
+            t1 = bo.run(key, objectives.hartmann6_quality, cfg)
+            t2 = bo.run(key, lambda p: a * objectives.hartmann6_quality(p) + b, scaled)
+            return t1.poses, t2.poses
+
+        p1, p2 = jax.jit(jax.vmap(both))(jax.random.split(jax.random.PRNGKey(5), 4))
+        assert not np.allclose(p1[:, cfg.n_init:], p1[:, cfg.n_init - 1 : -1])  # the BO moves
+        np.testing.assert_allclose(np.asarray(p2), np.asarray(p1), rtol=1e-6, atol=1e-9)
+
+
+TINY = bo.BOConfig(n_steps=6, n_init=3, n_candidates=32, n_starts=2, ascent_steps=3)
+
+
+@pytest.mark.parametrize("method", ["random", "lhs", "turbo"])
+def test_methods_run_vmapped(method):
+    cfg = bo.method_config(method, TINY)
+    keys = jax.random.split(jax.random.PRNGKey(2), 6)
+    tr = jax.jit(jax.vmap(lambda k: bo.run(k, objectives.hartmann6_quality, cfg)))(keys)
+    assert np.all(np.isfinite(np.asarray(tr.qualities)))
+    assert bool(jnp.all(space.contains(tr.poses)))
+    u = np.asarray(space.to_unit(tr.poses))
+    if method == "lhs":  # the whole budget is one Latin hypercube: one point per stratum per axis
+        n = cfg.n_total
+        strata = np.sort(np.floor(u * n).astype(int), axis=1)
+        np.testing.assert_array_equal(strata, np.broadcast_to(np.arange(n)[None, :, None], strata.shape))
+    if method in ("random", "lhs"):  # no GP: no fit recorded
+        np.testing.assert_array_equal(np.asarray(tr.params.log_noise_var), np.log(np.float32(0.01)))
+    if method == "turbo":
+        assert tr.params.log_lengthscale.shape == (6, cfg.n_steps, 6)  # ARD
+        assert len(np.unique(u[:, cfg.n_init:].round(6), axis=0)) > 1
+
+
+def _turbo_reference(improved, tol_s, tol_f, cfg):
+    """TuRBO-1's rule written out as in Eriksson et al.'s reference implementation."""
+    length, succ, fail, restarts = cfg.length_init, 0, 0, 0
+    for ok in improved:
+        if ok:
+            succ, fail = succ + 1, 0
+        else:
+            succ, fail = 0, fail + 1
+        if succ == tol_s:
+            length, succ = min(2.0 * length, cfg.length_max), 0
+        elif fail == tol_f:
+            length, fail = length / 2.0, 0
+        if length < cfg.length_min:
+            length, succ, fail, restarts = cfg.length_init, 0, 0, restarts + 1
+    return length, succ, fail, restarts
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.lists(st.booleans(), min_size=1, max_size=60))
+def test_turbo_trust_region_follows_the_reference_rule(improved):
+    cfg = bo.method_config("turbo", TINY)
+    ts = bo.TurboState(jnp.float32(cfg.turbo.length_init), jnp.int32(0), jnp.int32(0), jnp.int32(0))
+    update = _TURBO_UPDATE(cfg)
+    for ok in improved:
+        ts = update(ts, jnp.asarray(ok))
+    ref = _turbo_reference(improved, cfg.turbo.success_tol, 6, cfg.turbo)
+    assert float(ts.length) == pytest.approx(ref[0])
+    assert (int(ts.n_success), int(ts.n_failure), int(ts.n_restarts)) == ref[1:]
+
+
+def _TURBO_UPDATE(cfg, _cache={}):  # noqa: B006 - one compile for all examples
+    if "f" not in _cache:
+        _cache["f"] = jax.jit(lambda ts, ok: bo._turbo_update(ts, ok, jnp.asarray(True), cfg))
+    return _cache["f"]
+
+
+def test_turbo_trust_region_box():
+    """Centred on the best point, side L·w with w the ARD length-scales at geometric mean 1."""
+    cfg = bo.method_config("turbo", TINY)
+    s = bo.init(jax.random.PRNGKey(0), cfg)
+    x = jnp.full((cfg.n_total, 6), 0.5).at[1].set(jnp.asarray([0.2, 0.5, 0.5, 0.5, 0.5, 0.9]))
+    y = jnp.zeros(cfg.n_total).at[1].set(1.0)
+    s = s._replace(data=gp.Data(x, y, jnp.arange(cfg.n_total) < 3))
+    ls = jnp.log(jnp.asarray([1.0, 4.0, 1.0, 1.0, 0.25, 1.0]))
+    low, high = bo._trust_region(s, s.params._replace(log_lengthscale=ls), cfg)
+    half = 0.5 * 0.8 * np.array([1.0, 4.0, 1.0, 1.0, 0.25, 1.0])
+    center = np.array([0.2, 0.5, 0.5, 0.5, 0.5, 0.9])
+    np.testing.assert_allclose(low, np.clip(center - half, 0, 1), rtol=1e-6)
+    np.testing.assert_allclose(high, np.clip(center + half, 0, 1), rtol=1e-6)
+
+
+def test_ei_fallback_is_taken_and_counted_where_ei_vanishes():
+    """With a margin far above any reachable quality, EI underflows to 0 on every candidate in
+    float32: every BO step falls back to log-EI, and the trace says so."""
+    cfg = dataclasses.replace(TINY, xi=1e3)
+    keys = jax.random.split(jax.random.PRNGKey(4), 3)
+    tr = jax.jit(jax.vmap(lambda k: bo.run(k, objectives.hartmann6_quality, cfg)))(keys)
+    np.testing.assert_array_equal(np.asarray(tr.n_ei_fallbacks), cfg.n_steps)
+    assert bool(jnp.all(space.contains(tr.poses)))
 
 
 def test_deep_kernel_end_to_end():
@@ -157,3 +296,18 @@ def test_deep_kernel_end_to_end():
     )
     assert np.asarray(tr.best_so_far[:, -1]).mean() > float(rand.max(axis=1).mean()) + 0.1
     assert gp.GPParams is type(tr.params)
+
+    # DKL: the same φ_D fine-tuned online through the LML; it moves φ_D and never lowers the LML
+    dkl = dataclasses.replace(cfg, kernel="dkl", n_steps=3, dkl_lr=1e-3)
+    state = bo.init(jax.random.PRNGKey(2), dkl)
+    design = space.from_unit(state.design, dkl.box)
+    for p in design:
+        state = bo.update(state, p, objectives.hartmann6_quality(p), dkl)
+    _, after = jax.jit(lambda s: bo.acquire(s, dkl))(state)
+    moved = [float(jnp.max(jnp.abs(a - b))) for a, b in
+             zip(jax.tree.leaves(after.method_state), jax.tree.leaves(res.params), strict=True)]
+    assert max(moved) > 0
+    data, _, _ = bo._standardise(state.data)
+    lml = [float(gp.log_marginal_likelihood(after.params, data, deep_kernel.features(p)))
+           for p in (res.params, after.method_state)]
+    assert lml[1] >= lml[0] - 1e-4, lml
