@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 __all__ = ["main", "build_parser"]
@@ -207,8 +208,20 @@ def _run_study(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command. Bad input (an unreadable or inconsistent data file, an invalid value, a
+    missing file) prints one line ``jaxus <command>: <message>`` on stderr and returns 2; the
+    messages name the file and what is allowed (set ``JAXUS_TRACEBACK=1`` for the traceback)."""
     args = build_parser().parse_args(argv)
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError) as e:  # DatasetError, CheckpointMismatch are ValueErrors
+        if os.environ.get("JAXUS_TRACEBACK"):
+            raise
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if isinstance(e, FileNotFoundError) and e.filename and str(e.filename) not in msg:
+            msg = f"{e.filename}: {msg}"
+        print(f"jaxus {args.command}: {msg}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

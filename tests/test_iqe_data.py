@@ -67,7 +67,7 @@ def test_bad_files_name_the_file(tmp_path):
     recs = data.scan(root)
     broken = recs[2].image
     broken.write_bytes(b"not a png at all")
-    with pytest.raises(data.DatasetError, match=f"{broken}: unreadable image"):
+    with pytest.raises(data.DatasetError, match=f"{broken}: unreadable image \\(allowed: 8-bit PNG"):
         data.load(root, 32)
     with pytest.raises(data.DatasetError, match="missing.png: image file not found"):
         data.read_image(tmp_path / "missing.png")
@@ -87,6 +87,59 @@ def test_bad_files_name_the_file(tmp_path):
     (root / "manifest.csv").write_text("id,grade,image\nx,7,images/1/x.png\n")
     with pytest.raises(data.DatasetError, match="manifest.csv:2: grade 7"):
         data.scan(root)
+    (root / "manifest.csv").write_text("id,grade,image,split\nx,2,images/1/x.png,validation\n")
+    with pytest.raises(data.DatasetError, match="manifest.csv:2: split 'validation' is not one "
+                                                "of train, val"):
+        data.scan(root)
+
+
+def test_zero_one_and_zero_255_masks_are_the_same_mask(tmp_path):
+    rng = np.random.default_rng(0)
+    m = (rng.random((32, 32)) < 0.3).astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "01.png"), m)
+    cv2.imwrite(str(tmp_path / "0255.png"), m * 255)
+    for name in ("01.png", "0255.png"):
+        np.testing.assert_array_equal(data.read_mask(tmp_path / name, (32, 32)), m)
+
+
+def test_empty_mask_on_a_grade5_image_is_flagged(tmp_path):
+    root = data.write_synthetic(tmp_path / "g5", n_per_class=1, size=32)
+    rec = [r for r in data.scan(root) if r.grade == 5][0]
+    cv2.imwrite(str(rec.mask), np.zeros((32, 32), np.uint8))
+    with pytest.raises(data.DatasetError, match=f"{rec.mask}: empty mask on a grade-5 image"):
+        data.load(root, 32, masks=True)
+    assert data.load(root, 32, masks=False).masks is None  # classifier use is unaffected
+
+
+def test_resize_without_opencv_uses_pillow_or_says_what_is_missing(monkeypatch):
+    import builtins
+
+    pil = pytest.importorskip("PIL")
+    a = (np.arange(40 * 40) % 251).astype(np.uint8).reshape(40, 40)
+    with_cv2 = data._resize(a, 32, nearest=True)
+    real_import = builtins.__import__
+
+    def no_cv2(name, *args, **kw):
+        if name == "cv2":
+            raise ImportError("no cv2")
+        return real_import(name, *args, **kw)
+
+    monkeypatch.setattr(builtins, "__import__", no_cv2)
+    out = data._resize(a, 32, nearest=True)
+    assert out.shape == (32, 32) and out.dtype == np.uint8
+    # nearest neighbour picks source pixels: every output value occurs in the input
+    assert set(np.unique(out)) <= set(np.unique(a)) and with_cv2.shape == out.shape
+    assert abs(float(data._resize(a, 32, nearest=False).mean()) - float(a.mean())) < 3
+
+    def no_cv2_no_pil(name, *args, **kw):
+        if name == "cv2" or name.startswith("PIL"):
+            raise ImportError(name)
+        return real_import(name, *args, **kw)
+
+    monkeypatch.setattr(builtins, "__import__", no_cv2_no_pil)
+    with pytest.raises(data.DatasetError, match="needs OpenCV or Pillow"):
+        data._resize(a, 32, nearest=False)
+    del pil
 
 
 def test_epoch_indices_balanced_and_deterministic():
@@ -142,6 +195,31 @@ def test_resume_gives_the_same_numbers(ds, tmp_path):
     (tmp_path / "ck" / "progress.json").write_text(json.dumps({**prog, "epoch": 2, "step": 1}))
     with pytest.raises(RuntimeError, match="disagree"):
         train.fit(m, a.images, a.grades, cfg3, ckpt_dir=tmp_path / "ck", progress=False)
+
+
+def test_checkpoint_of_another_run_is_refused(ds, tmp_path):
+    a = data.load(ds, 32)
+    m = build_model("classifier-ssop", default_config("classifier-ssop", **TINY_CLS))
+    cfg = train.default_train_config("classifier-ssop", epochs=1, **FAST)
+    ck = tmp_path / "ck"
+    v1, _ = train.fit(m, a.images, a.grades, cfg, ckpt_dir=ck, progress=False)
+    other_lr = dataclasses.replace(cfg, lr=0.5 * cfg.lr, epochs=2)
+    with pytest.raises(train.CheckpointMismatch, match=r"lr 0\.02 != 0\.01"):
+        train.fit(m, a.images, a.grades, other_lr, ckpt_dir=ck, progress=False)
+    other_data = a.images.copy()
+    other_data[0, 0, 0] ^= 1
+    with pytest.raises(train.CheckpointMismatch, match="data differs"):
+        train.fit(m, other_data, a.grades, dataclasses.replace(cfg, epochs=2), ckpt_dir=ck,
+                  progress=False)
+    # fresh=True starts over: the same numbers as a run without any checkpoint
+    v_fresh, h_fresh = train.fit(m, a.images, a.grades, other_lr, ckpt_dir=ck, progress=False,
+                                 fresh=True)
+    v_none, h_none = train.fit(m, a.images, a.grades, other_lr, progress=False)
+    np.testing.assert_allclose(h_fresh["loss"], h_none["loss"], rtol=1e-5)
+    # extending the epochs of the same run resumes (the fingerprint leaves out `epochs`)
+    _, h_more = train.fit(m, a.images, a.grades, dataclasses.replace(other_lr, epochs=3),
+                          ckpt_dir=ck, progress=False)
+    np.testing.assert_allclose(h_more["loss"][:2], h_fresh["loss"], rtol=1e-6)
 
 
 def _leaves(tree):
@@ -217,3 +295,32 @@ def test_cli_train_then_score(ds, tmp_path, capsys):
     assert 0.0 <= float(lines[0].split()[-1]) <= 1.0
     assert main(["score", "--model", str(out), img, "--force", "3", "--f-min", "5"]) == 0
     assert capsys.readouterr().out.strip().endswith("0.0000")
+
+
+def test_cli_bad_input_prints_one_line_and_exits_2(ds, tmp_path, capsys):
+    from jaxus.cli import main
+
+    corrupt = tmp_path / "corrupt.png"
+    corrupt.write_bytes(b"\x89PNG not really")
+    out = tmp_path / "est"
+    assert main(["score", "--model", str(out), str(corrupt)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("jaxus score: ") and "meta.json" in err[0]
+    assert main(["train-iqe", "--data", str(ds), "--kind", "unet", "--out", str(out),
+                 "--size", "32", "--channels", "1", "--unet-width", "4", "--unet-depth", "1",
+                 "--epochs", "1", "--batch-size", "20", "--no-progress"]) == 0
+    capsys.readouterr()
+    assert main(["score", "--model", str(out), str(corrupt)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"jaxus score: {corrupt}: unreadable image (allowed: 8-bit PNG, JPEG, BMP or "
+                   "TIFF)"]
+    assert main(["train-iqe", "--data", str(tmp_path / "nowhere"), "--kind", "unet", "--out",
+                 str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nowhere: not a directory" in err[0]
+    # a second run with other settings is refused with one line, not silently resumed
+    assert main(["train-iqe", "--data", str(ds), "--kind", "unet", "--out", str(out),
+                 "--size", "32", "--channels", "1", "--unet-width", "4", "--unet-depth", "1",
+                 "--epochs", "2", "--batch-size", "20", "--lr", "0.5", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "checkpoint was written by another run" in err[0] and "lr" in err[0]

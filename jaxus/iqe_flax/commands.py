@@ -42,6 +42,9 @@ def add_subcommands(sub) -> None:
                    help="U-Net loss (classifiers use cross-entropy)")
     p.add_argument("--split", choices=["train", "all"], default="train",
                    help="train on the manifest's train split (default) or on every image")
+    p.add_argument("--fresh", action="store_true",
+                   help="start over, overwriting OUT/checkpoint (a checkpoint of another run "
+                        "is otherwise refused)")
     _model_args(p)
     p.set_defaults(func=_train)
 
@@ -117,7 +120,7 @@ def _train(args) -> int:
     model = estimator.build_model(args.kind, config)
     t0 = time.perf_counter()
     variables, hist = train.fit(model, arrays.images, targets, tcfg,
-                                ckpt_dir=Path(args.out) / "checkpoint",
+                                ckpt_dir=Path(args.out) / "checkpoint", fresh=args.fresh,
                                 progress=not args.no_progress, desc=f"train {args.kind}")
     estimator.save_estimator(args.out, args.kind, config, variables,
                              train_config=dataclasses.asdict(tcfg), history=hist,

@@ -16,7 +16,7 @@ Images are read as 8-bit grayscale (``cv2.IMREAD_GRAYSCALE``; colour files are c
 OpenCV's BGR→gray weights) and become float32 (H, W) = pixel/255 in [0, 1]: the same array the
 simulator renders, so training and in-loop scoring see the same input. The model's
 ``InputConfig`` then replicates gray to 3 channels (USQNet reads 3 channels) and normalises.
-Masks are PNGs (> 127 is foreground) or polygon JSON ``{"image", "width", "height", "polygons":
+Masks are PNGs (0/1-valued masks: > 0 is foreground; otherwise > 127, e.g. 0/255) or polygon JSON ``{"image", "width", "height", "polygons":
 [[[x, y], ...]]}`` rasterised with ``cv2.fillPoly``. Every failure raises :class:`DatasetError`
 naming the offending file.
 """
@@ -44,6 +44,8 @@ __all__ = [
 ]
 
 GRADES = (1, 2, 3, 4, 5)
+SPLITS = ("train", "val")
+IMAGE_FORMATS = "8-bit PNG, JPEG, BMP or TIFF"
 
 
 class DatasetError(ValueError):
@@ -111,10 +113,14 @@ def scan(root) -> list[Record]:
                     raise DatasetError(f"{manifest}:{i}: bad grade {row['grade']!r}") from e
                 if grade not in GRADES:
                     raise DatasetError(f"{manifest}:{i}: grade {grade} not in 1..5")
+                split = row.get("split") or "train"
+                if split not in SPLITS:
+                    raise DatasetError(f"{manifest}:{i}: split {split!r} is not one of "
+                                       f"{', '.join(SPLITS)} (or empty for train)")
                 records.append(Record(row["id"], root / row["image"], grade,
                                       _opt_path(root, row.get("mask")),
                                       _opt_path(root, row.get("polygon")),
-                                      row.get("split") or "train"))
+                                      split))
         return records
     for g in GRADES:
         folder = root / str(g)
@@ -148,15 +154,34 @@ def _imread_gray(path: Path) -> np.ndarray | None:
 
 
 def _resize(a: np.ndarray, size: int, nearest: bool) -> np.ndarray:
-    import cv2
-
+    """Resize an (H, W) uint8 array to (size, size): OpenCV (INTER_NEAREST / INTER_AREA down /
+    INTER_LINEAR up), or Pillow's NEAREST / BOX / BILINEAR where OpenCV is missing."""
     if a.shape == (size, size):
         return a
+    down = max(a.shape) > size
+    try:
+        import cv2
+    except ImportError:
+        try:
+            from PIL import Image
+        except ImportError as e:
+            raise DatasetError(f"resizing {a.shape[1]}x{a.shape[0]} to {size}x{size} needs OpenCV "
+                               "or Pillow; neither is installed (or pack the data with "
+                               "`jaxus pack-iqe-data` at the model size)") from e
+        mode = Image.NEAREST if nearest else (Image.BOX if down else Image.BILINEAR)
+        return np.asarray(Image.fromarray(a).resize((size, size), mode))
     if nearest:
         interp = cv2.INTER_NEAREST
     else:
-        interp = cv2.INTER_AREA if max(a.shape) > size else cv2.INTER_LINEAR
+        interp = cv2.INTER_AREA if down else cv2.INTER_LINEAR
     return cv2.resize(a, (size, size), interpolation=interp)
+
+
+def binarise_mask(m: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 {0, 1}: a 0/1-valued mask as is (> 0), any other 8-bit mask by > 127."""
+    if m.size and int(m.max()) <= 1:
+        return (m > 0).astype(np.uint8)
+    return (m > 127).astype(np.uint8)
 
 
 def read_image(path, size: int | None = None, require_size: bool = False) -> np.ndarray:
@@ -169,7 +194,7 @@ def read_image(path, size: int | None = None, require_size: bool = False) -> np.
         raise DatasetError(f"{path}: image file not found")
     img = _imread_gray(path)
     if img is None or img.size == 0:
-        raise DatasetError(f"{path}: unreadable image")
+        raise DatasetError(f"{path}: unreadable image (allowed: {IMAGE_FORMATS})")
     if size is not None and img.shape != (size, size):
         if require_size:
             raise DatasetError(f"{path}: image is {img.shape[1]}x{img.shape[0]}, "
@@ -215,7 +240,7 @@ def read_mask(path, shape: tuple[int, int]) -> np.ndarray:
     if m.shape != tuple(shape):
         raise DatasetError(f"{path}: mask is {m.shape[1]}x{m.shape[0]} but its image is "
                            f"{shape[1]}x{shape[0]}")
-    return (m > 127).astype(np.uint8)
+    return binarise_mask(m)
 
 
 def load(source, size: int = 224, require_size: bool = False, masks: bool | None = None,
@@ -238,6 +263,9 @@ def load(source, size: int = 224, require_size: bool = False, masks: bool | None
             m = z["masks"] if ("masks" in z.files and masks is not False) else None
             if masks and m is None:
                 raise DatasetError(f"{source}: has no masks")
+            bad = sorted(set(np.asarray(z["split"]).tolist()) - set(SPLITS))
+            if bad:
+                raise DatasetError(f"{source}: split names {bad} not in {', '.join(SPLITS)}")
             return Arrays(imgs, z["grades"].astype(np.int32), m, z["ids"], z["split"])
     records = scan(source) if isinstance(source, (str, Path)) else list(source)
     has_mask = [r.mask is not None or r.polygon is not None for r in records]
@@ -258,7 +286,11 @@ def load(source, size: int = 224, require_size: bool = False, masks: bool | None
             raise DatasetError(f"{r.image}: image is {raw.shape[1]}x{raw.shape[0]}, "
                                f"expected {size}x{size}")
         if masks:
-            mk = read_mask(r.mask if r.mask is not None else r.polygon, raw.shape)
+            src = r.mask if r.mask is not None else r.polygon
+            mk = read_mask(src, raw.shape)
+            if r.grade == 5 and not mk.any():
+                raise DatasetError(f"{src}: empty mask on a grade-5 image {r.image} (grade 5 is a "
+                                   "clear bladder; its mask must mark it)")
             mask_list.append(_resize(mk, size, nearest=True))
         images.append(_resize(raw, size, nearest=False))
     return Arrays(

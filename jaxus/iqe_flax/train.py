@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import json
 import math
 import os
@@ -43,7 +44,13 @@ __all__ = [
     "fit",
     "predict",
     "reference_area",
+    "CheckpointMismatch",
+    "run_fingerprint",
 ]
+
+
+class CheckpointMismatch(ValueError):
+    """A checkpoint on disk was written by a run with other settings or data."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -199,9 +206,45 @@ def _load_checkpoint(ckpt_dir: Path, template: TrainState):
     return jax.tree.map(jnp.asarray, state), progress
 
 
+def run_fingerprint(model, images: np.ndarray, targets: np.ndarray, labels: np.ndarray,
+                    cfg: TrainConfig) -> dict:
+    """What a resume must match: the training config (all fields but ``epochs``, which a resume
+    may extend), sha256 of the model definition, and sha256 of the training data (images,
+    targets, sampler labels: bytes, dtype and shape)."""
+    def digest(*arrays) -> str:
+        h = hashlib.sha256()
+        for a in arrays:
+            a = np.ascontiguousarray(a)
+            h.update(f"{a.dtype}{a.shape}".encode())
+            h.update(a.tobytes())
+        return h.hexdigest()[:16]
+
+    tc = dataclasses.asdict(cfg)
+    tc.pop("epochs")
+    return {"train_config": tc, "model": hashlib.sha256(repr(model).encode()).hexdigest()[:16],
+            "data": digest(images, targets, labels)}
+
+
+def _check_fingerprint(ckpt_dir: Path, progress: dict, want: dict) -> None:
+    have = progress.get("fingerprint")
+    if have is None:
+        raise CheckpointMismatch(f"{ckpt_dir}: checkpoint has no run fingerprint (written by an "
+                                 "older jaxus); delete it or start fresh (--fresh)")
+    diffs = []
+    for k, v in want["train_config"].items():
+        if have["train_config"].get(k) != v:
+            diffs.append(f"{k} {have['train_config'].get(k)!r} != {v!r}")
+    for k in ("model", "data"):
+        if have.get(k) != want[k]:
+            diffs.append(f"{k} differs")
+    if diffs:
+        raise CheckpointMismatch(f"{ckpt_dir}: checkpoint was written by another run ("
+                                 + "; ".join(diffs) + "); delete it or start fresh (--fresh)")
+
+
 def fit(model, images: np.ndarray, targets: np.ndarray, cfg: TrainConfig, *,
         labels: np.ndarray | None = None, variables=None, ckpt_dir=None, progress: bool = True,
-        desc: str = "train"):
+        desc: str = "train", fresh: bool = False):
     """Train ``model`` and return ``(variables, history)``.
 
     Args:
@@ -209,7 +252,10 @@ def fit(model, images: np.ndarray, targets: np.ndarray, cfg: TrainConfig, *,
       images: (n, S, S) uint8.
       labels: (n,) used by the balanced sampler (default: ``targets`` for a classifier).
       variables: initial variables (default: ``init_variables(model, cfg.seed)``).
-      ckpt_dir: if given, a checkpoint is written after every epoch and training resumes from it.
+      ckpt_dir: if given, a checkpoint is written after every epoch and training resumes from it
+        when it was written by the same run (:func:`run_fingerprint`: config but epochs, model,
+        data); a checkpoint of another run raises :class:`CheckpointMismatch`.
+      fresh: ignore (overwrite) an existing checkpoint in ``ckpt_dir``.
     Returns:
       variables ``{"params", "batch_stats"}`` and history ``{"loss": [epoch-mean losses]}``.
     """
@@ -227,7 +273,11 @@ def fit(model, images: np.ndarray, targets: np.ndarray, cfg: TrainConfig, *,
     history: dict[str, list] = {"loss": []}
     start = 0
     ckpt_dir = None if ckpt_dir is None else Path(ckpt_dir)
-    if ckpt_dir is not None:
+    fingerprint = run_fingerprint(model, images, targets, labels, cfg)
+    if ckpt_dir is not None and not fresh:
+        pf = ckpt_dir / "progress.json"
+        if pf.is_file():
+            _check_fingerprint(ckpt_dir, json.loads(pf.read_text()), fingerprint)
         restored = _load_checkpoint(ckpt_dir, state)
         if restored is not None:
             state, prog = restored
@@ -252,7 +302,8 @@ def fit(model, images: np.ndarray, targets: np.ndarray, cfg: TrainConfig, *,
             bar.set_postfix(epoch=epoch + 1, loss=f"{history['loss'][-1]:.4f}")
         if ckpt_dir is not None:
             _save_checkpoint(ckpt_dir, state, {"epoch": epoch + 1, "history": history,
-                                               "train_config": dataclasses.asdict(cfg)})
+                                               "train_config": dataclasses.asdict(cfg),
+                                               "fingerprint": fingerprint})
     if bar is not None:
         bar.close()
     return {"params": state.params, "batch_stats": state.batch_stats}, history
