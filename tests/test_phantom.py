@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from jaxus import space
 from jaxus.phantom import (
@@ -209,27 +211,219 @@ def test_images_in_range_and_masks_inside_fan(lhs_scans):
         assert set(np.unique(s.mask)) <= {0.0, 1.0}
 
 
-def test_grade_rule_and_contact_minimum(lhs_scans):
+def test_grade_rule_follows_appearance(lhs_scans):
     poses, scans = lhs_scans
-    for name, s in scans.items():
+    for s in scans.values():
         q, g = s.quality, s.grade
         assert np.all((q >= 0) & (q <= 1))
-        below = poses[:, 2] < float(PHANTOMS[name].min_force)
-        assert np.all(g[below] == 1) and np.all(q[below] == 0)
+        empty = s.mask.reshape(len(q), -1).sum(1) == 0
+        # grade 1 exactly when the bladder does not appear, and then the mask is empty and q = 0
+        np.testing.assert_array_equal(g == 1, ~s.appears)
+        np.testing.assert_array_equal(g == 1, empty)
+        np.testing.assert_array_equal(g == 1, q == 0)
         expect = np.minimum(5, 1 + np.floor(5 * q)).astype(int)
-        np.testing.assert_array_equal(g[~below], expect[~below])
-        assert np.all((q > 0.8) == (g == 5) | (q == 0.8))
+        np.testing.assert_array_equal(g[s.appears], expect[s.appears])
+        assert np.all(q[s.appears] >= 0.2)
+        np.testing.assert_array_equal(g == 5, q >= 0.8)  # HQR (q > 0.8) lies inside grade 5
         np.testing.assert_allclose(s.force, poses[:, 2], rtol=0.01)
+        assert len(np.unique(g)) == 5  # every grade occurs under LHS
+
+
+def _dilate(m: np.ndarray, r: int) -> np.ndarray:
+    """Binary dilation of (H, W) ``m`` by a (2r+1)² square (NumPy reference, no wrap-around)."""
+    h, w = m.shape
+    p = np.pad(m, r)
+    out = np.zeros_like(m)
+    for dy in range(2 * r + 1):
+        for dx in range(2 * r + 1):
+            out |= p[dy:dy + h, dx:dx + w]
+    return out
+
+
+def _ring_cnr(img: np.ndarray, mask: np.ndarray, fan: np.ndarray) -> float:
+    """CNR of a 2-px ring around ``mask`` (inside the fan) against the mask, in NumPy."""
+    m = mask > 0.5
+    ring = _dilate(m, 2) & ~m & fan
+    a, b = img[ring], img[m]
+    return float((a.mean() - b.mean()) / np.sqrt(a.var() + b.var() + 1e-4))
+
+
+def test_mask_marks_a_dark_bladder_the_image_shows(lhs_scans):
+    # Oracle on the pixels, computed here without the renderer's measurements: the masked region
+    # is darker than a ring around it, and better grades show more contrast.
+    _, scans = lhs_scans
+    fan = fan_mask(CFG.imaging)
+    for name, s in scans.items():
+        shown = np.flatnonzero(s.appears)
+        cnr = np.array([_ring_cnr(s.image[i], s.mask[i], fan) for i in shown])
+        # (a few rings run into a dropout or past the fan's edge, whose dark pixels are no tissue)
+        assert np.mean(cnr > 0.2) >= 0.97, (name, np.sort(cnr)[:5])
+        assert np.mean(cnr > 0.5) > 0.9, (name, np.mean(cnr > 0.5))
+        g = s.grade[shown]
+        assert np.median(cnr[g == 5]) > np.median(cnr[g == 2]), name
+        # the lumen is dark: most masked pixels are below a quarter of the display range
+        dark = np.array([np.mean(s.image[i][s.mask[i] > 0] < 0.25) for i in shown])
+        assert np.median(dark) > 0.7, (name, np.median(dark))
+        # the renderer's wall CNR and the ring CNR measured here agree in rank
+        wall = np.minimum(s.cnr_anterior, s.cnr_posterior)[shown]
+        rank = lambda x: np.argsort(np.argsort(x))  # noqa: E731
+        assert np.corrcoef(rank(wall), rank(cnr))[0, 1] > 0.25, name
+
+
+def test_uncoupled_frames_are_dark_with_empty_mask_and_grade_1():
+    # barely touching (well below the nominal contact force): nothing is coupled
+    poses = np.array([[x, y, f, 0.0, 0.0, 0.0] for x in (-0.01, 0.005, 0.02)
+                      for y in (-0.005, 0.005) for f in (0.2, 0.5)], np.float32)
+    names = [NAMES[i % 3] for i in range(len(poses))]
+    s = _scans(names, poses)
+    fan = fan_mask(CFG.imaging)
+    deep = fan & (np.arange(48)[:, None] > 8)  # below the reverberation band
+    assert not s.coupled.any()
+    assert np.all(s.mask.reshape(len(poses), -1).sum(1) == 0)
+    assert np.all(s.grade == 1) and np.all(s.quality == 0)
+    assert np.all(s.image[:, deep].mean(1) < 0.1), s.image[:, deep].mean(1)
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.tuples(*[st.floats(float(lo), float(hi), allow_nan=False)
+                            for lo, hi in zip((*space.REGION.low[:2], 0.2, *space.REGION.low[3:]),
+                                              space.REGION.high, strict=True)]),
+                min_size=1, max_size=12),
+       st.sampled_from(NAMES))
+def test_mask_and_grade_agree_with_the_pixels_for_any_pose(poses, name):
+    poses = np.asarray(poses, np.float32)
+    s = _scans(name, poses)
+    fan = fan_mask(CFG.imaging)
+    for i in range(len(poses)):
+        m = s.mask[i] > 0.5
+        assert not np.any(m & ~fan)
+        assert (s.grade[i] == 1) == (not m.any())
+        if m.any():  # the masked bladder is darker than its surroundings in the image
+            assert _ring_cnr(s.image[i], s.mask[i], fan) > 0.2
+        if not s.coupled[i]:
+            assert s.grade[i] == 1
+
+
+def test_coupling_grows_gradually_with_force():
+    # one centred pose, the force swept from barely touching to 20 N: the near field brightens
+    # and the coupled footprint widens step by step, with no jump at the nominal contact force
+    forces = np.linspace(0.5, 20.0, 40)
+    poses = np.tile([0.004, 0.002, 0.0, 0.0, 0.12, 0.2], (len(forces), 1)).astype(np.float32)
+    poses[:, 2] = forces
+    s = _scans("P0", poses)
+    fan = fan_mask(CFG.imaging)
+    near = fan & (np.arange(48)[:, None] >= 2) & (np.arange(48)[:, None] < 10)
+    bright = s.image[:, near].mean(1)
+    cols = (np.where(near, s.image, 0).sum(1) / np.maximum(near.sum(0), 1) > 0.2).sum(1)
+    assert bright[-1] > bright[0] + 0.15
+    assert np.all(np.diff(bright) > -0.02), np.diff(bright)
+    steps = np.abs(np.diff(bright))
+    assert steps.max() < 0.35 * (bright.max() - bright.min()), steps
+    assert cols[-1] > cols[0] and np.all(np.diff(cols) >= -1)
+
+
+def test_compression_flattens_and_moves_the_bladder():
+    forces = np.array([5.0, 20.0], np.float32)
+    poses = np.tile([0.004, 0.002, 0.0, 0.0, 0.0, 0.2], (2, 1)).astype(np.float32)
+    poses[:, 2] = forces
+    s = _scans("P0", poses)
+    assert s.contact.indentation[1] > s.contact.indentation[0] + 1e-3
+    rows = [np.flatnonzero(s.mask[i].any(1)) for i in range(2)]
+    cols = [np.flatnonzero(s.mask[i].any(0)) for i in range(2)]
+    height = [r.max() - r.min() + 1 for r in rows]
+    width = [c.max() - c.min() + 1 for c in cols]
+    assert height[1] < height[0] and width[1] >= width[0], (height, width)
+    assert rows[1].max() != rows[0].max() or rows[1].min() != rows[0].min()
+    # the image content moves with it: the dark lumen's rows follow the mask
+    dark = [np.flatnonzero((s.image[i][:, 20:28] < 0.1).mean(1) > 0.6) for i in range(2)]
+    assert dark[1].max() - dark[1].min() < dark[0].max() - dark[0].min()
+
+
+def test_section_area_matches_monte_carlo():
+    from jaxus.phantom.ultrasound import section_area
+
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        axes = rng.uniform(0.01, 0.04, 3)
+        yaw = rng.uniform(-1, 1)
+        c, s_ = np.cos(yaw), np.sin(yaw)
+        rb = np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1.0]])
+        centre = rng.uniform(-0.01, 0.01, 3)
+        n = rng.normal(size=3)
+        n /= np.linalg.norm(n)
+        point = centre + rng.uniform(-0.5, 0.5) * np.min(axes) * n
+        # sample a square of the plane and count points inside the ellipsoid
+        e1 = np.cross(n, [0.3, 0.5, 0.8])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n, e1)
+        half = 0.05
+        uv = rng.uniform(-half, half, (200_000, 2))
+        p = point + uv[:, :1] * e1 + uv[:, 1:] * e2
+        inside = np.sum((((p - centre) @ rb) / axes) ** 2, 1) <= 1
+        mc = inside.mean() * (2 * half) ** 2
+        got = float(section_area(jnp.asarray(centre), jnp.asarray(axes), jnp.asarray(rb),
+                                 jnp.asarray(point), jnp.asarray(n)))
+        assert abs(got - mc) < 0.03 * mc + 2e-6, (got, mc)
+
+
+def test_indentation_does_not_depend_on_probe_mass(monkeypatch):
+    from jaxus.phantom import contact
+
+    poses = jnp.asarray(space.latin_hypercube(jax.random.key(12), 8))
+    phs = stack_phantoms([PHANTOMS[NAMES[i % 3]] for i in range(8)])
+
+    def settle_all():
+        return jax.jit(jax.vmap(contact.settle))(phs, poses)
+
+    light = settle_all()
+    original = contact.mjx_model
+    monkeypatch.setattr(contact, "mjx_model", lambda: original(contact.SOLVER_ITERATIONS,
+                                                               contact.LS_ITERATIONS, mass=1.5))
+    assert float(contact.mjx_model().body_mass[2]) == pytest.approx(1.5)
+    heavy = settle_all()
+    np.testing.assert_allclose(np.asarray(heavy.force), np.asarray(poses[:, 2]), rtol=0.01)
+    np.testing.assert_allclose(np.asarray(heavy.indentation), np.asarray(light.indentation),
+                               atol=2e-5)
+
+
+def test_random_phantom_instances():
+    a, b = make_phantom(jax.random.key(1)), make_phantom(jax.random.key(1))
+    c = make_phantom(jax.random.key(2))
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert not np.allclose(a.bladder_axes, c.bladder_axes)
+    from jaxus.phantom.phantoms import RANDOM_RANGES
+
+    draws = [make_phantom(jax.random.key(k)) for k in range(20)]
+    for name in ("bladder_axes", "bladder_compliance", "gel_attenuation"):
+        lo, hi = (np.asarray(v) for v in RANDOM_RANGES[name])
+        vals = np.stack([np.asarray(getattr(p, name)) for p in draws])
+        assert np.all((vals >= lo - 1e-6) & (vals <= hi + 1e-6)), name
+        assert np.all(vals.std(0) > 0.1 * (hi - lo)), name  # they do spread over the range
+    fixed = make_phantom(jax.random.key(3), layer_thickness=0.0, min_force=6.0)
+    assert float(fixed.layer_thickness) == 0 and float(fixed.min_force) == 6.0
+    with pytest.raises(ValueError, match="unknown field"):
+        make_phantom(bladder_size=1.0)
+    # a batch of random instances scans like the named phantoms
+    phs = stack_phantoms(draws[:4] * (BATCH // 4))
+    s = _scan_stacked(phs, jnp.tile(jnp.asarray([0.0, 0.0, 12.0, 0.0, 0.0, 0.0]), (BATCH, 1)))
+    g = np.asarray(s.grade)[:4]
+    assert np.all((g >= 1) & (g <= 5))
+    assert len({float(x) for x in np.asarray(s.image[:4]).mean((1, 2))}) == 4
 
 
 def test_hqr_share_under_lhs_is_about_9pct(lhs_scans):
     _, scans = lhs_scans
     for name, s in scans.items():
         share = float(np.mean(s.quality > 0.8))
-        assert 0.05 <= share <= 0.15, (name, share)
+        assert 0.03 <= share <= 0.16, (name, share)
 
 
 def test_every_pose_parameter_matters(lhs_scans):
+    # sweeping any one parameter across region A from the best sampled pose changes q; x, y and
+    # roll (what moves the section) lose the HQR on their own, and so do at least one of f_z
+    # (coupling, compression), pitch (centring, in-plane tilt) and yaw (section length) — which
+    # ones depends on the phantom: centring and tilt are modifiers of the grade, not vetoes
     poses, scans = lhs_scans
     for name in NAMES:
         best = poses[int(np.argmax(scans[name].quality))]
@@ -241,7 +435,9 @@ def test_every_pose_parameter_matters(lhs_scans):
             sweeps.append(p)
         q = _scans(name, np.concatenate(sweeps)).quality.reshape(6, 16)
         assert scans[name].quality.max() > 0.8
-        assert np.all(q.min(axis=1) < 0.8), (name, q.min(axis=1))
+        assert np.all(q.max(axis=1) - q.min(axis=1) > 0.03), (name, q.max(1) - q.min(1))
+        assert np.all(q[[0, 1, 3]].min(axis=1) < 0.8), (name, q.min(axis=1))
+        assert np.sum(q.min(axis=1) < 0.8) >= 4, (name, q.min(axis=1))
 
 
 def test_landscape_differs_between_phantoms(lhs_scans):

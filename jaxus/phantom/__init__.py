@@ -5,12 +5,17 @@ Public names: :data:`PHANTOMS`, :class:`Phantom`, :func:`make_phantom`, :func:`s
 returning :class:`ContactState`, :class:`ImagingConfig`, :func:`render`.
 """
 
-from jaxus.phantom.contact import ContactState, settle
-from jaxus.phantom.phantoms import PHANTOMS, Phantom, make_phantom, stack_phantoms
-from jaxus.phantom.scan import Scan, ScanConfig, scan, scan_batch
-from jaxus.phantom.ultrasound import ImagingConfig, fan_mask, grade_of, render
+# Bumped whenever the simulated world (images, ground truth, contact) changes, so cached study
+# stages built on an older world are not reused (jaxus.study.pipeline.stage_dirs hashes it).
+SIMULATOR_VERSION = "2-issue15-rubric"
+
+from jaxus.phantom.contact import ContactState, settle  # noqa: E402
+from jaxus.phantom.phantoms import PHANTOMS, Phantom, make_phantom, stack_phantoms  # noqa: E402
+from jaxus.phantom.scan import Scan, ScanConfig, scan, scan_batch  # noqa: E402
+from jaxus.phantom.ultrasound import ImagingConfig, fan_mask, grade_of, render  # noqa: E402
 
 __all__ = [
+    "SIMULATOR_VERSION",
     "PHANTOMS",
     "Phantom",
     "make_phantom",

@@ -8,6 +8,10 @@ slide joint along the probe axis ``-R e_z``, driven by a motor with ``ctrl = f_z
 loop). The probe face is a capsule of radius 10 mm whose axis is the elevation direction ``R e_y``:
 its cross-section in the imaging plane (``R e_x``, ``-R e_z``) is the 10 mm arc of the
 micro-convex array. Gravity is off: the robot's force controller compensates the probe's weight.
+MuJoCo's soft contact is an acceleration-level constraint whose stiffness scales with the
+effective mass; the settle rescales the phantom's time constant by ``sqrt(m / PROBE_MASS_REF)``
+so the gel's stiffness in N/m, hence the indentation at a given force, does not depend on the
+probe's mass (``test_indentation_does_not_depend_on_probe_mass``).
 
 At rest the slide joint is in equilibrium, so the contact force projected on the probe axis equals
 the commanded ``f_z`` (the quantity a wrist force sensor reports); with a frictionless contact the
@@ -43,16 +47,25 @@ __all__ = [
     "SETTLE_METHODS",
     "element_height",
     "coupling",
+    "pressure_coupling",
+    "scene_xml",
+    "COUPLING_PRESSURE",
 ]
 
 PROBE_RADIUS = 0.010  # m, radius of curvature of the micro-convex face (MC10-5R10S)
 ELEVATION_HALF_WIDTH = 0.0025  # m, half the elevation aperture (capsule half-length)
 PROBE_MASS = 0.2  # kg
+PROBE_MASS_REF = 0.2  # kg: the mass that Phantom.contact_timeconst is calibrated for
 SLIDE_DAMPING = 60.0  # N s / m; ≈ critical damping of the probe on the gel
 COUPLING_TOLERANCE = 3e-4  # m: gel fills gaps thinner than this between face and surface
 COUPLING_SOFTNESS = 1e-4  # m: width of the smooth step at the tolerance
 
-SCENE_XML = f"""
+def scene_xml(mass: float = PROBE_MASS) -> str:
+    """The MJX scene with a probe of ``mass`` kg (:data:`SCENE_XML` is the default mass)."""
+    return _SCENE_TEMPLATE.format(mass=mass)
+
+
+_SCENE_TEMPLATE = f"""
 <mujoco model="jaxus_phantom">
   <option timestep="0.002" gravity="0 0 0" cone="pyramidal"/>
   <default><geom condim="1" solref="0.045 1" solimp="0.8 0.95 0.008 0.5 2"/></default>
@@ -61,7 +74,7 @@ SCENE_XML = f"""
     <body name="carriage" pos="0 0 0">
       <body name="probe" pos="0 0 0">
         <joint name="slide" type="slide" axis="0 0 -1" damping="{SLIDE_DAMPING}"/>
-        <geom name="face" type="capsule" size="{PROBE_RADIUS}" mass="{PROBE_MASS}"
+        <geom name="face" type="capsule" size="{PROBE_RADIUS}" mass="{{mass}}"
               fromto="0 {-ELEVATION_HALF_WIDTH} {PROBE_RADIUS}
                       0 {ELEVATION_HALF_WIDTH} {PROBE_RADIUS}"/>
       </body>
@@ -70,7 +83,9 @@ SCENE_XML = f"""
   <actuator><motor joint="slide" gear="1" ctrllimited="false"/></actuator>
 </mujoco>
 """
+SCENE_XML = scene_xml()
 _CARRIAGE = 1  # body id (0 is the world)
+_PROBE = 2
 
 
 class ContactState(NamedTuple):
@@ -138,13 +153,14 @@ LS_ITERATIONS = 8
 
 
 @functools.cache
-def mjx_model(iterations: int = SOLVER_ITERATIONS, ls_iterations: int = LS_ITERATIONS):
-    """The MJX model of :data:`SCENE_XML` with the solver capped at ``iterations`` Newton steps of
-    ``ls_iterations`` line-search steps (built once per setting, on first use)."""
+def mjx_model(iterations: int = SOLVER_ITERATIONS, ls_iterations: int = LS_ITERATIONS,
+              mass: float = PROBE_MASS):
+    """The MJX model of :func:`scene_xml` (probe of ``mass`` kg) with the solver capped at
+    ``iterations`` Newton steps of ``ls_iterations`` line-search steps (built once per setting)."""
     import mujoco
     from mujoco import mjx
 
-    m = mujoco.MjModel.from_xml_string(SCENE_XML)
+    m = mujoco.MjModel.from_xml_string(scene_xml(mass))
     m.opt.iterations, m.opt.ls_iterations = iterations, ls_iterations
     with jax.ensure_compile_time_eval():  # a cached model must hold concrete arrays, not tracers
         return mjx.put_model(m)
@@ -167,6 +183,36 @@ def coupling(apex: jax.Array, rot: jax.Array, theta: jax.Array, n_elevation: int
     elev = jnp.linspace(-ELEVATION_HALF_WIDTH, ELEVATION_HALF_WIDTH, n_elevation)
     h = element_height(apex, rot, theta[..., None], elev)
     return jnp.mean(jax.nn.sigmoid((COUPLING_TOLERANCE - h) / COUPLING_SOFTNESS), axis=-1)
+
+
+# Pressure coupling: an element couples fully when its contact pressure reaches
+# COUPLING_PRESSURE[1] × the phantom's nominal pressure f_min / A_face, and not below
+# COUPLING_PRESSURE[0] × it (gel with trapped micro-bubbles needs pressure to wet the lens).
+COUPLING_PRESSURE = (0.25, 1.6)
+
+
+def pressure_coupling(apex: jax.Array, rot: jax.Array, theta: jax.Array, normal_force: jax.Array,
+                      min_force: jax.Array, n_elevation: int = 5) -> jax.Array:
+    """Acoustic coupling in [0, 1] of each element at arc angles ``theta`` (1-D, the whole array)
+    from the contact pressure of a Winkler (bed-of-springs) contact.
+
+    Each face point's compression is ``δ = s·softplus((tol − h) / s)`` (h its height above the
+    undeformed surface; the gel film fills gaps thinner than ``tol``); the normal force spreads
+    over the face in proportion to ``δ``, so the pressure relative to the nominal pressure
+    ``f_min / A_face`` is ``ρ = (F_n / f_min) · δ / mean(δ)``. The coupling is the mean over the
+    elevation aperture of ``σ((tol − h)/s) · S(ρ; 0.25, 1.6)`` (S the smoothstep): it grows with
+    force gradually — the coupled footprint of the convex face widens as the probe indents — with
+    no step at ``f_min``. ``min_force`` is the nominal contact force: 1.6 × its evenly spread
+    pressure couples an element fully.
+    """
+    elev = jnp.linspace(-ELEVATION_HALF_WIDTH, ELEVATION_HALF_WIDTH, n_elevation)
+    h = element_height(apex, rot, theta[..., None], elev)
+    x = (COUPLING_TOLERANCE - h) / COUPLING_SOFTNESS
+    delta = COUPLING_SOFTNESS * jax.nn.softplus(x)
+    rho = (normal_force / min_force) * delta / jnp.maximum(jnp.mean(delta), 1e-9)
+    lo, hi = COUPLING_PRESSURE
+    t = jnp.clip((rho - lo) / (hi - lo), 0.0, 1.0)
+    return jnp.mean(jax.nn.sigmoid(x) * t * t * (3.0 - 2.0 * t), axis=-1)
 
 
 SETTLE_METHODS = ("equilibrium", "dynamic")
@@ -215,7 +261,10 @@ def settle(
     x, y, f_z, roll, pitch, yaw = (pose[i] for i in range(6))
     rot = rotation(roll, pitch, yaw)
     base = mjx_model()
-    solref = jnp.stack([phantom.contact_timeconst, jnp.ones_like(phantom.contact_timeconst)])
+    # the soft contact's stiffness is k·m with k ∝ 1/τ²: scale τ by sqrt(m / m_ref) so the
+    # indentation at a given force does not depend on the probe's mass
+    tau = phantom.contact_timeconst * jnp.sqrt(base.body_mass[_PROBE] / PROBE_MASS_REF)
+    solref = jnp.stack([tau, jnp.ones_like(tau)])
     model = base.replace(
         body_pos=base.body_pos.at[_CARRIAGE].set(jnp.stack([x, y, jnp.zeros_like(x)])),
         body_quat=base.body_quat.at[_CARRIAGE].set(quaternion(roll, pitch, yaw)),

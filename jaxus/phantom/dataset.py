@@ -47,6 +47,7 @@ __all__ = [
     "read_manifest",
     "mask_polygons",
     "contact_sheet",
+    "grade_sheets",
 ]
 
 MANIFEST_FIELDS = (
@@ -301,8 +302,8 @@ def contact_sheet(
                 [0.025, -0.006, 10.0, 0.10, 0.10, 0.30],  # off-centre, tilted
                 [-0.030, 0.010, 8.0, -0.15, -0.15, -0.40],  # far off, oblique
                 [0.000, 0.015, 12.0, 0.20, 0.00, 0.00],  # out-of-plane section
-                [0.006, 0.000, 6.2, 0.00, 0.20, 0.10],  # low force, rocked: edge dropout
-                [0.006, 0.000, 5.0, 0.00, 0.00, 0.10],  # below contact force
+                [0.006, 0.000, 5.0, 0.00, 0.20, 0.10],  # low force, rocked: edge dropout
+                [0.006, 0.000, 0.5, 0.00, 0.00, 0.10],  # barely touching: not coupled
             ],
             dtype=np.float32,
         )
@@ -318,7 +319,7 @@ def contact_sheet(
                 ax.contour(np.asarray(s.mask[j]), [0.5], colors="r", linewidths=0.6)
             ax.set_title(
                 f"{name} grade {int(s.grade[j])} q={float(s.quality[j]):.2f}\n"
-                f"f={float(s.force[j]):.1f} N",
+                f"f={float(s.force[j]):.1f} N CNR={float(min(s.cnr_anterior[j], s.cnr_posterior[j])):.1f}",
                 fontsize=7,
             )
             ax.axis("off")
@@ -326,3 +327,54 @@ def contact_sheet(
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def grade_sheets(
+    out_dir: str,
+    phantoms: Sequence[str] = ("P0", "P1", "P2"),
+    config: ScanConfig = _DEFAULT_CONFIG,
+    *,
+    per_phantom: int = 4,
+    n_poses: int = 256,
+    seed: int = 0,
+) -> list[str]:
+    """One PNG per grade, ``out_dir/grade_<g>.png``: ``per_phantom`` scans of that grade per
+    phantom (rows), the first ones of a Latin hypercube of ``n_poses`` poses over region A
+    (``jax.random.key(seed)``), with the mask outline in red and the rubric's measurements in each
+    title (v completeness, a size, CNR of the weaker wall, s sharpness). Returns the paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    poses = np.asarray(space.latin_hypercube(jax.random.key(seed), n_poses))
+    scans = {name: jax.tree_util.tree_map(np.asarray, scan_batch(PHANTOMS[name],
+                                                                 jnp.asarray(poses), config))
+             for name in phantoms}
+    paths = []
+    for grade in range(1, 6):
+        fig, axes = plt.subplots(len(phantoms), per_phantom,
+                                 figsize=(2.3 * per_phantom, 2.6 * len(phantoms)), squeeze=False)
+        for i, name in enumerate(phantoms):
+            s = scans[name]
+            idx = np.flatnonzero(s.grade == grade)[:per_phantom]
+            for j in range(per_phantom):
+                ax = axes[i, j]
+                ax.axis("off")
+                if j >= len(idx):
+                    continue
+                k = int(idx[j])
+                ax.imshow(s.image[k], cmap="gray", vmin=0, vmax=1)
+                if s.mask[k].sum() > 0:
+                    ax.contour(s.mask[k], [0.5], colors="r", linewidths=0.6)
+                cnr = min(float(s.cnr_anterior[k]), float(s.cnr_posterior[k]))
+                ax.set_title(f"{name} g{grade} q={float(s.quality[k]):.2f} f={poses[k, 2]:.0f}N\n"
+                             f"v={float(s.completeness[k]):.2f} a={float(s.visible[k]):.2f} "
+                             f"CNR={cnr:.1f} s={float(s.sharpness[k]):.2f}", fontsize=6.5)
+        fig.suptitle(f"grade {grade}", fontsize=9)
+        fig.tight_layout()
+        path = os.path.join(out_dir, f"grade_{grade}.png")
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        paths.append(path)
+    return paths

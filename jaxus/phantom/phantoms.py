@@ -29,7 +29,10 @@ from flax import struct
 # position lies outside it
 MAX_CONTACT_TIMECONST = 0.08
 
-__all__ = ["Phantom", "make_phantom", "stack_phantoms", "PHANTOMS", "INCH", "MAX_CONTACT_TIMECONST"]
+__all__ = [
+    "Phantom", "make_phantom", "stack_phantoms", "PHANTOMS", "INCH", "MAX_CONTACT_TIMECONST",
+    "RANDOM_RANGES",
+]
 
 INCH = 0.0254  # m
 
@@ -49,8 +52,12 @@ class Phantom:
       gel_echo: () scatter amplitude of the gel (relative).
       layer_echo: () scatter amplitude of the ballistic gel (relative; clear gel scatters little).
       contact_timeconst: () MuJoCo solref time constant of the surface (s); larger is softer.
-      min_force: () smallest axial force that couples the probe acoustically (N).
+      min_force: () nominal contact force (N): its pressure spread evenly over the face couples
+        an element fully (``contact.pressure_coupling``; coupling grows gradually below it), and
+        the paper's feedback rule sets q = 0 below it (``iqe_flax.score.qc_with_force``).
       speckle_seed: () uint32 seed of the scatterer map (fixed in the phantom frame).
+      bladder_compliance: () vertical strain of the bladder per metre of probe indentation (1/m):
+        the bladder flattens (volume kept) under the probe (``ultrasound.compressed_bladder``).
     """
 
     bladder_center: jax.Array
@@ -65,6 +72,7 @@ class Phantom:
     contact_timeconst: jax.Array
     min_force: jax.Array
     speckle_seed: jax.Array
+    bladder_compliance: jax.Array
 
     @property
     def effective_axes(self) -> jax.Array:
@@ -87,30 +95,80 @@ def _timeconst(value) -> float:
     return value
 
 
-def make_phantom(
-    *,
-    bladder_center: Sequence[float] = (0.004, 0.002, -0.050),
-    bladder_axes: Sequence[float] = (0.036, 0.018, 0.020),
-    bladder_yaw: float = 0.2,
-    bladder_fill: float = 1.0,
-    layer_thickness: float = 0.0,
-    gel_attenuation: float = 0.4,
-    layer_attenuation: float = 0.9,
-    gel_echo: float = 1.0,
-    layer_echo: float = 0.25,
-    contact_timeconst: float = 0.045,
-    min_force: float = 6.0,
-    speckle_seed: int = 0,
-) -> Phantom:
+_DEFAULTS = dict(
+    bladder_center=(0.004, 0.002, -0.050),
+    bladder_axes=(0.036, 0.018, 0.020),
+    bladder_yaw=0.2,
+    bladder_fill=1.0,
+    layer_thickness=0.0,
+    gel_attenuation=0.4,
+    layer_attenuation=0.9,
+    gel_echo=1.0,
+    layer_echo=0.25,
+    contact_timeconst=0.045,
+    min_force=6.0,
+    speckle_seed=0,
+    bladder_compliance=40.0,
+)
+
+# Ranges of make_phantom(key): uniform in [lo, hi] per parameter (per axis for the 3-vectors).
+RANDOM_RANGES = dict(
+    bladder_center=((-0.010, -0.005, -0.060), (0.010, 0.005, -0.042)),
+    bladder_axes=((0.026, 0.013, 0.014), (0.042, 0.022, 0.023)),
+    bladder_yaw=(-0.4, 0.4),
+    bladder_fill=(0.6, 1.0),
+    layer_thickness=(0.0, 0.018),
+    gel_attenuation=(0.3, 0.6),
+    layer_attenuation=(0.7, 1.1),
+    gel_echo=(0.7, 1.3),
+    layer_echo=(0.15, 0.4),
+    contact_timeconst=(0.03, 0.06),
+    min_force=(5.5, 7.5),
+    bladder_compliance=(15.0, 60.0),
+)
+
+
+def _random_params(key: jax.Array) -> dict:
+    keys = jax.random.split(key, len(RANDOM_RANGES) + 1)
+    out = {}
+    for k, (name, (lo, hi)) in zip(keys, RANDOM_RANGES.items(), strict=False):
+        lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+        u = np.asarray(jax.random.uniform(k, lo.shape), np.float64)
+        v = lo + u * (hi - lo)
+        out[name] = tuple(v) if v.ndim else float(v)
+    out["speckle_seed"] = int(jax.random.randint(keys[-1], (), 0, 2**31 - 1))
+    return out
+
+
+def make_phantom(key: jax.Array | None = None, **params) -> Phantom:
     """Build a validated :class:`Phantom` (float32 arrays).
 
-    ``bladder_center`` is given for the phantom *without* a layer; the layer pushes it down by
-    ``layer_thickness`` (the layer is poured on top of the same phantom, as in the paper).
+    ``make_phantom(**params)`` takes the keyword fields below (defaults: P0's bladder, no layer);
+    ``make_phantom(key, **params)`` draws every field not given from :data:`RANDOM_RANGES`
+    (a random phantom instance for generalisation studies; same key → same phantom).
+
+    Fields: ``bladder_center`` (3,), ``bladder_axes`` (3,), ``bladder_yaw``, ``bladder_fill``,
+    ``layer_thickness``, ``gel_attenuation``, ``layer_attenuation``, ``gel_echo``, ``layer_echo``,
+    ``contact_timeconst``, ``min_force``, ``speckle_seed``, ``bladder_compliance`` (see
+    :class:`Phantom`). ``bladder_center`` is given for the phantom *without* a layer; the layer
+    pushes it down by ``layer_thickness`` (the layer is poured on top of the same phantom, as in
+    the paper).
 
     Raises:
-      ValueError: on non-finite or out-of-range parameters (non-positive axes/fill/time constant,
-        negative layer, a bladder that pokes through the surface, a seed outside uint32).
+      ValueError: on an unknown field, non-finite or out-of-range parameters (non-positive
+        axes/fill/time constant, negative layer or compliance, a bladder that pokes through the
+        surface, a seed outside uint32).
     """
+    unknown = sorted(set(params) - set(_DEFAULTS))
+    if unknown:
+        raise ValueError(f"make_phantom: unknown field(s) {unknown}; allowed: {sorted(_DEFAULTS)}")
+    base = dict(_DEFAULTS) if key is None else {**_DEFAULTS, **_random_params(key)}
+    return _build(**{**base, **params})
+
+
+def _build(*, bladder_center, bladder_axes, bladder_yaw, bladder_fill, layer_thickness,
+           gel_attenuation, layer_attenuation, gel_echo, layer_echo, contact_timeconst,
+           min_force, speckle_seed, bladder_compliance) -> Phantom:
     c = np.asarray(bladder_center, dtype=np.float64)
     a = np.asarray(bladder_axes, dtype=np.float64)
     if c.shape != (3,) or a.shape != (3,):
@@ -127,7 +185,8 @@ def make_phantom(
         raise ValueError("the bladder must lie below the gel surface (centre z + axis z < 0)")
     if not (0 <= int(speckle_seed) < 2**32):
         raise ValueError(f"speckle_seed must fit in uint32, got {speckle_seed!r}")
-    for name, v in (("gel_attenuation", gel_attenuation), ("layer_attenuation", layer_attenuation)):
+    for name, v in (("gel_attenuation", gel_attenuation), ("layer_attenuation", layer_attenuation),
+                    ("bladder_compliance", bladder_compliance)):
         if not (np.isfinite(v) and v >= 0):
             raise ValueError(f"{name} must be >= 0, got {v!r}")
     f32 = lambda v: jnp.asarray(v, dtype=jnp.float32)  # noqa: E731
@@ -144,6 +203,7 @@ def make_phantom(
         contact_timeconst=f32(_timeconst(contact_timeconst)),
         min_force=f32(_positive("min_force", min_force)),
         speckle_seed=jnp.asarray(int(speckle_seed), dtype=jnp.uint32),
+        bladder_compliance=f32(bladder_compliance),
     )
 
 
@@ -155,14 +215,22 @@ def stack_phantoms(phantoms: Sequence[Phantom]) -> Phantom:
 
 
 # P1/P2: ballistic gel is stiffer than the bladder phantom's gel (smaller time constant, less
-# indentation), attenuates more, and needs a little more force to couple through.
+# indentation), attenuates more, and needs a little more force to couple through. Each phantom
+# also holds its own bladder (size, shape, depth, orientation, fill, compliance) and body wall
+# (gel attenuation and echogenicity), so P2 (unseen by φ_D) is not P0 with a layer.
 PHANTOMS: Mapping[str, Phantom] = MappingProxyType(
     {
         "P0": make_phantom(speckle_seed=0),
         "P1": make_phantom(
+            bladder_center=(-0.003, -0.001, -0.047), bladder_axes=(0.032, 0.016, 0.018),
+            bladder_yaw=-0.15, bladder_fill=0.9, gel_attenuation=0.45, gel_echo=0.9,
+            bladder_compliance=30.0,
             layer_thickness=0.38 * INCH, contact_timeconst=0.038, min_force=6.5, speckle_seed=1
         ),
         "P2": make_phantom(
+            bladder_center=(0.007, 0.003, -0.051), bladder_axes=(0.040, 0.020, 0.022),
+            bladder_yaw=0.35, bladder_fill=0.85, gel_attenuation=0.5, gel_echo=1.1,
+            bladder_compliance=50.0,
             layer_thickness=0.63 * INCH, contact_timeconst=0.034, min_force=7.0, speckle_seed=2
         ),
     }

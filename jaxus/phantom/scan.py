@@ -66,12 +66,17 @@ class Scan(NamedTuple):
 
     Attributes:
       image: (H, W) float32 B-mode image in [0, 1].
-      mask: (H, W) float32 ground-truth bladder mask in {0, 1} (inside the fan).
-      quality: () ground-truth normalised quality in [0, 1] (0 when the force is below contact).
-      grade: () int32 ground-truth class 1..5 (``min(5, 1 + floor(5 q))``; 1 below contact).
+      mask: (H, W) float32 ground-truth mask in {0, 1}: the bladder where it is imaged (coupled
+        scan lines, tissue above display floor and noise); empty when the bladder does not appear.
+      quality: () ground-truth normalised quality in [0, 1]: 0 when the bladder does not appear,
+        else 0.2 + 0.8 · rubric score (ultrasound module docstring).
+      grade: () int32 ground-truth class 1..5 (``min(5, 1 + floor(5 q))``; 1 ⇔ not appearing).
       force: () settled contact force along the probe axis (N); equals the commanded f_z.
       contact: the full :class:`ContactState` (apex, rot, indentation, normal force, ...).
-      visible, centring, sharpness: () the quality factors.
+      visible (size), centring, sharpness, centroid_angle: () rubric measurements.
+      coupled: () bool, at least one scan line coupled.
+      appears, completeness, cnr_anterior, cnr_posterior, dropout, tilt_angle, section_area: ()
+        the remaining rubric measurements (:class:`jaxus.phantom.ultrasound.Rendered`).
     """
 
     image: jax.Array
@@ -85,6 +90,13 @@ class Scan(NamedTuple):
     sharpness: jax.Array
     centroid_angle: jax.Array
     coupled: jax.Array
+    appears: jax.Array
+    completeness: jax.Array
+    cnr_anterior: jax.Array
+    cnr_posterior: jax.Array
+    dropout: jax.Array
+    tilt_angle: jax.Array
+    section_area: jax.Array
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
@@ -126,6 +138,13 @@ def scan(phantom: Phantom, pose: jax.Array, config: ScanConfig = ScanConfig()) -
         out.sharpness,
         out.centroid_angle,
         out.coupled,
+        out.appears,
+        out.completeness,
+        out.cnr_anterior,
+        out.cnr_posterior,
+        out.dropout,
+        out.tilt_angle,
+        out.section_area,
     )
 
 

@@ -16,22 +16,36 @@ with ``c`` the coupling of the array element at ``θ`` (probe face geometry and 
 tissue echogenicity (gel, clear ballistic gel, near-anechoic urine), ``s`` the Rayleigh speckle
 envelope of two Gaussian scatterer fields hashed on a lattice fixed in the phantom frame and blurred
 by a separable Gaussian PSF, ``B`` specular boundary echoes ∝ cos²(incidence) blurred by the
-elevation slice thickness, ``L`` the two-way attenuation ``2 f Σ α_k ℓ_k`` along the straight ray
+elevation slice thickness (the lumen/tissue transition too: partial volume over a beam of width
+``σ = 0.4 mm + slice · |n · e_elev|``), ``L`` the two-way attenuation ``2 f Σ α_k ℓ_k`` along the straight ray
 from the face (bladder path via ray-ellipsoid intersection, layer path via the plane ``z = −t``),
 and ``G_tgc = 2 f α_tgc (r − ρ)``. The image is ``clip((20 log10 A + gain) / DR, 0, 1)``.
 
-Ground-truth quality (documented in ``docs/phantom.md``):
+``c(θ)`` comes from the contact pressure (:func:`jaxus.phantom.contact.pressure_coupling`), so it
+grows gradually with force; poorly coupled lines also fill with reverberation haze. An electronic
+noise floor is amplified by the TGC, so deep and attenuated regions (the ballistic layer's loss)
+lose contrast. Tissue under the probe is compressed: it moves down with the local indentation
+(decaying with depth), and the bladder is flattened (volume kept) and pushed down by
+``Phantom.bladder_compliance`` × indentation.
 
-    q = S(v; 0.5, 0.75) · exp(−½ (θ_c / 0.22)^4) · S(s_b; 0.1, 0.4) · S(κ; 0.8, 0.98)
-        · 1[f ≥ f_min],
+Ground truth (the paper's 5-level rubric, measured on what is imaged; ``docs/phantom.md``):
 
-with ``S(x; lo, hi)`` the smoothstep from 0 at ``lo`` to 1 at ``hi``; ``v`` = coupled visible
-bladder area / area of the bladder's largest vertical central section; ``θ_c`` = polar angle of the
-bladder centroid seen from the apex (0 = centred); ``s_b`` = boundary sharpness, the mean of
-``1 / (1 + 3 |n · e_elev|)`` over the imaged wall (``n`` the wall normal: walls oblique to the
-imaging plane blur over the slice thickness); ``κ`` = face contact fraction.
-The 1–5 grade is ``1 + floor(5 q)`` capped at 5, and grade 1 whenever ``f < f_min``; so
-``q > 0.8`` (the paper's HQR) is grade 5.
+* imaged pixels: inside the fan, on a scan line with coupling >= 0.5, where tissue would show
+  above the display floor and 6 dB above the noise; the mask is the lumen inside them (pixels
+  whose elevation slice is >= 70 % urine).
+* the bladder *appears* when the masked area is >= ``A_APPEAR`` (30 mm²) and the better of its
+  two walls has a CNR >= 0.5; then grade >= 2, else grade 1, quality 0 and an empty mask (grade 1
+  exactly when the bladder does not appear).
+* ``q = 0.2 + 0.8 · score`` when it appears, with
+  ``score = S(v; 0.4, 0.95) · S(a; 0.15, 0.7) · S(CNR_w; 0.5, 1.3) · S(s_b; 0.3, 0.6)
+  · (1 − 0.35 (1 − m_c)) · (1 − 0.2 (1 − m_t))``:
+  ``v`` = masked area / area of the bladder's section by the imaging plane (completeness:
+  dropout, fan edges, depth), ``a`` = masked area / largest vertical central section (size),
+  ``CNR_w`` = the smaller of the anterior and posterior wall contrast-to-noise ratios measured on
+  the image pixels (tissue band 1–6 mm outside the wall vs the lumen), ``s_b`` = wall sharpness
+  (slice-thickness blur of walls oblique to the plane), and the modifiers ``m_c`` (centring,
+  polar angle of the mask centroid) and ``m_t`` (in-plane tilt of the section's major axis).
+  Grade = ``min(5, 1 + floor(5 q))``, so grade 5 ⇔ ``q >= 0.8``.
 """
 
 from __future__ import annotations
@@ -43,7 +57,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxus.phantom.contact import PROBE_RADIUS, ContactState, coupling
+from jaxus.phantom.contact import PROBE_RADIUS, ContactState, element_height, pressure_coupling
 from jaxus.phantom.phantoms import Phantom
 
 __all__ = ["ImagingConfig", "Rendered", "render", "grade_of", "fan_mask"]
@@ -98,33 +112,56 @@ class ImagingConfig:
 
 
 class Rendered(NamedTuple):
-    """Output of :func:`render` for one pose: image (H, W) in [0, 1], mask (H, W) in {0, 1}, the
-    ground-truth quality () in [0, 1], grade () int32 in 1..5, and the quality factors ()."""
+    """Output of :func:`render` for one pose: image (H, W) in [0, 1], mask (H, W) in {0, 1} (the
+    imaged bladder), the ground-truth quality () in [0, 1], grade () int32 in 1..5, and the
+    rubric's measurements () (see the module docstring)."""
 
     image: jax.Array
     mask: jax.Array
     quality: jax.Array
     grade: jax.Array
-    visible: jax.Array
-    centring: jax.Array
-    sharpness: jax.Array
-    centroid_angle: jax.Array
-    contact: jax.Array
-    coupled: jax.Array
+    visible: jax.Array  # imaged bladder area / largest central section (size, a)
+    centring: jax.Array  # modifier m_c in (0, 1]
+    sharpness: jax.Array  # s_b
+    centroid_angle: jax.Array  # rad, polar angle of the mask centroid
+    contact: jax.Array  # mean pressure coupling over the array
+    coupled: jax.Array  # bool: at least one scan line coupled (>= 0.5)
+    appears: jax.Array  # bool: the bladder appears (grade >= 2)
+    completeness: jax.Array  # v: imaged area / section area in the plane
+    cnr_anterior: jax.Array
+    cnr_posterior: jax.Array
+    dropout: jax.Array  # share of the in-fan section on uncoupled lines
+    tilt_angle: jax.Array  # rad, in-plane angle of the section's major axis
+    section_area: jax.Array  # m², bladder section by the imaging plane
 
 
-# Quality-rule constants (see the module docstring); tuned so that ≈9% of region A is HQR on P0-P2.
-Q_VISIBLE = (0.5, 0.75)  # visible-area share: smoothstep from .. to
-Q_CENTRING_SIGMA = 0.22  # rad, of the flat-top centring exp(-½ (θ_c / σ)^4)
+# Rubric constants (module docstring, docs/phantom.md); tuned so that ≈ 9 % of region A is HQR.
+A_APPEAR = 3e-5  # m² (30 mm²): smallest imaged lumen area that "appears"
+CNR_APPEAR = 0.5  # and the better of its two walls must show at least this contrast
+LUMEN_SHARE = 0.7  # a pixel is lumen where >= 70 % of the slice is urine (partial volume)
+Q_COMPLETE = (0.4, 0.95)
+Q_SIZE = (0.15, 0.7)
+Q_CNR = (0.5, 1.3)
+Q_SHARPNESS = (0.3, 0.6)
 Q_SHARPNESS_GAIN = 3.0  # k in 1 / (1 + k |n · e_elev|)
-Q_SHARPNESS = (0.1, 0.4)
-Q_CONTACT = (0.8, 0.98)
-FORCE_GATE_SOFTNESS = 0.25  # N
+CENTRING_SIGMA, CENTRING_WEIGHT = 0.25, 0.35  # rad; score × (1 − w (1 − exp(−½ (θ_c/σ)²)))
+TILT_SIGMA, TILT_WEIGHT = 0.4, 0.2
+LINE_COUPLED = 0.5  # a scan line with coupling >= this is imaged
+DISPLAY_FLOOR = 0.12  # tissue must display above this (of the [0, 1] range) to be imaged
+SNR_MIN_DB = 6.0  # and this far above the noise floor
+CNR_BAND = (1e-3, 6e-3)  # m: tissue band outside the wall used for the wall CNR
+CNR_MIN_PIXELS = 3
 URINE_ATTENUATION = 0.02  # dB/cm/MHz
 URINE_ECHO = 0.015
 WALL_ECHO = 4.0
 LAYER_ECHO_INTERFACE = 2.5
 WALL_SIGMA = 4e-4  # m
+NOISE_FLOOR = 2.5e-3  # electronic noise amplitude at the face (relative to unit tissue echo)
+HAZE = 0.35  # reverberation haze of a fully uncoupled line (relative amplitude)
+HAZE_DEPTH = 0.03  # m, decay length of the haze
+COMPRESSION_DEPTH = 0.03  # m, decay length of the tissue displacement under the probe
+COMPRESSION_WIDTH = 0.03  # m, lateral reach of the bladder's compression
+MAX_FLATTENING = 0.5
 
 
 def fan_mask(config: ImagingConfig) -> np.ndarray:
@@ -139,10 +176,10 @@ def fan_mask(config: ImagingConfig) -> np.ndarray:
     )
 
 
-def grade_of(quality: jax.Array, coupled: jax.Array) -> jax.Array:
-    """The 1–5 grade: ``min(5, 1 + floor(5 q))``, and 1 where ``coupled`` is False."""
+def grade_of(quality: jax.Array, appears: jax.Array) -> jax.Array:
+    """The 1–5 grade: ``min(5, 1 + floor(5 q))``, and 1 where ``appears`` is False."""
     g = jnp.minimum(5, 1 + jnp.floor(5.0 * quality).astype(jnp.int32))
-    return jnp.where(coupled, g, 1).astype(jnp.int32)
+    return jnp.where(appears, g, 1).astype(jnp.int32)
 
 
 def _smoothstep(x: jax.Array, lo: float, hi: float) -> jax.Array:
@@ -236,12 +273,62 @@ def _z_overlap(z_from: jax.Array, z_to: jax.Array, lo, hi) -> jax.Array:
     return jnp.where(span > 1e-9, inter / jnp.maximum(span, 1e-9), inside.astype(jnp.float32))
 
 
+
+def _masked_stats(x: jax.Array, m: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Count, mean and variance of ``x`` over the boolean mask ``m`` (0 where empty)."""
+    mf = m.astype(jnp.float32)
+    n = jnp.sum(mf)
+    mu = jnp.sum(x * mf) / jnp.maximum(n, 1.0)
+    var = jnp.sum((x - mu) ** 2 * mf) / jnp.maximum(n, 1.0)
+    return n, mu, var
+
+
+def _cnr(img: jax.Array, tissue: jax.Array, lumen: jax.Array) -> jax.Array:
+    """``(μ_tissue − μ_lumen) / sqrt(σ²_tissue + σ²_lumen)`` on image pixels; 0 when either region
+    has fewer than ``CNR_MIN_PIXELS`` pixels (that wall is not imaged)."""
+    nt, mt, vt = _masked_stats(img, tissue)
+    nl, ml, vl = _masked_stats(img, lumen)
+    c = (mt - ml) / jnp.sqrt(vt + vl + 1e-4)
+    return jnp.where((nt >= CNR_MIN_PIXELS) & (nl >= CNR_MIN_PIXELS), jnp.maximum(c, 0.0), 0.0)
+
+
+def compressed_bladder(phantom: Phantom, state: ContactState) -> tuple[jax.Array, jax.Array]:
+    """Centre (3,) and semi-axes (3,) of the bladder under the probe's indentation.
+
+    With ``δ`` the indentation and ``w = exp(−½ (ρ / 30 mm)²)`` the lateral weight of the probe's
+    distance ``ρ`` to the bladder, the vertical strain is ``ε = min(0.5, compliance · δ · w)``: the
+    vertical semi-axis becomes ``a_z (1 − ε)``, the horizontal ones ``a / sqrt(1 − ε)`` (volume
+    kept), and the centre moves down by ``ε a_z`` (the posterior wall rests on the base) plus the
+    tissue's displacement ``δ w exp(−d_top / 30 mm)`` at the anterior wall's depth ``d_top``.
+    """
+    axes = phantom.effective_axes
+    c = phantom.bladder_center
+    delta = state.indentation
+    rho = jnp.hypot(state.apex[0] - c[0], state.apex[1] - c[1])
+    w = jnp.exp(-0.5 * (rho / COMPRESSION_WIDTH) ** 2)
+    eps = jnp.clip(phantom.bladder_compliance * delta * w, 0.0, MAX_FLATTENING)
+    d_top = jnp.maximum(-(c[2] + axes[2]), 0.0)
+    shift = eps * axes[2] + delta * w * jnp.exp(-d_top / COMPRESSION_DEPTH)
+    new_axes = axes * jnp.stack([1 / jnp.sqrt(1 - eps), 1 / jnp.sqrt(1 - eps), 1 - eps])
+    return c - jnp.stack([0.0 * shift, 0.0 * shift, shift]), new_axes
+
+
+def section_area(center, axes, rb, point, normal) -> jax.Array:
+    """Area (m²) of the section of the ellipsoid ``{x: |diag(1/a) R_bᵀ (x − c)| <= 1}`` by the
+    plane through ``point`` with unit ``normal``: ``π (1 − d²/h²)₊ a_x a_y a_z / h`` with
+    ``h² = Σ (R_bᵀ n)_i² a_i²`` the ellipsoid's half-width along ``n`` and ``d`` the centre's
+    distance to the plane (a sphere gives ``π (r² − d²)``)."""
+    nb = rb.T @ normal
+    h = jnp.sqrt(jnp.sum((nb * axes) ** 2))
+    d = jnp.dot(center - point, normal)
+    return jnp.pi * jnp.maximum(1 - (d / h) ** 2, 0.0) * jnp.prod(axes) / h
+
+
 def render(
     phantom: Phantom, state: ContactState, config: ImagingConfig = ImagingConfig()
 ) -> Rendered:
-    """B-mode image, mask and ground-truth quality of one settled probe (see module docstring)."""
+    """B-mode image, mask and ground truth of one settled probe (see module docstring)."""
     u_np, w_np = config.grid()
-    h, w = config.image_size
     uu, ww = (jnp.asarray(a, jnp.float32) for a in np.meshgrid(u_np, w_np))
     r = jnp.hypot(uu, ww)
     th = jnp.arctan2(uu, ww)
@@ -250,12 +337,20 @@ def render(
     pts = state.apex + uu[..., None] * lat - ww[..., None] * up  # (H, W, 3)
     ray = (pts - state.apex) / jnp.maximum(r, 1e-9)[..., None]  # unit ray direction
     face = state.apex + PROBE_RADIUS * ray
+    seg = r - PROBE_RADIUS  # depth below the face along the ray
 
-    # Bladder in unit-sphere coordinates.
-    axes = phantom.effective_axes
+    # Compression: tissue under each element moves down with that element's indentation,
+    # decaying with depth; X is the undeformed (material) point now imaged at P.
+    h_face = element_height(state.apex, state.rot, th, 0.0)
+    disp = jnp.minimum(h_face, 0.0) * jnp.exp(-jnp.maximum(seg, 0.0) / COMPRESSION_DEPTH)
+    mat = pts - disp[..., None] * jnp.array([0.0, 0.0, 1.0])
+    z_mat = mat[..., 2]
+
+    # Bladder (compressed) in unit-sphere coordinates.
+    centre, axes = compressed_bladder(phantom, state)
     cb, sb = jnp.cos(phantom.bladder_yaw), jnp.sin(phantom.bladder_yaw)
     rb = jnp.array([[cb, -sb, 0.0], [sb, cb, 0.0], [0.0, 0.0, 1.0]])
-    to_unit = lambda p: ((p - phantom.bladder_center) @ rb) / axes  # noqa: E731
+    to_unit = lambda p: ((p - centre) @ rb) / axes  # noqa: E731
     qp, qf = to_unit(pts), to_unit(face)
     k = jnp.linalg.norm(qp, axis=-1)
     inside = k < 1.0
@@ -265,53 +360,51 @@ def render(
     dist = (k - 1.0) / jnp.maximum(gnorm, 1e-9)  # ≈ signed distance to the wall (m)
 
     # Path lengths along the ray from the face and two-way attenuation (dB).
-    seg = r - PROBE_RADIUS
     z_face, z_pt = face[..., 2], pts[..., 2]
+    layer_bottom = -phantom.layer_thickness + jnp.minimum(h_face, 0.0) * jnp.exp(
+        -phantom.layer_thickness / COMPRESSION_DEPTH)
     l_bladder = seg * _segment_in_ellipsoid(qf, qp)
-    l_layer = seg * _z_overlap(z_face, z_pt, -phantom.layer_thickness, 0.0)
+    l_layer = seg * _z_overlap(z_face, z_pt, layer_bottom, 0.0)
     l_air = seg * _z_overlap(z_face, z_pt, 0.0, jnp.inf)
     l_gel = jnp.maximum(seg - l_bladder - l_layer - l_air, 0.0)
     fmhz = config.frequency_mhz
-    loss_db = (
-        2
-        * fmhz
-        * 100
-        * (
-            phantom.gel_attenuation * l_gel
-            + phantom.layer_attenuation * l_layer
-            + URINE_ATTENUATION * l_bladder
-        )
-    )
+    loss_db = 2 * fmhz * 100 * (phantom.gel_attenuation * l_gel
+                                + phantom.layer_attenuation * l_layer
+                                + URINE_ATTENUATION * l_bladder)
     tgc_db = 2 * fmhz * 100 * config.tgc_attenuation * seg
 
-    # Tissue echogenicity and Rayleigh speckle fixed in the phantom frame.
-    in_layer = (z_pt <= 0.0) & (z_pt > -phantom.layer_thickness)
-    echo = jnp.where(inside, URINE_ECHO, jnp.where(in_layer, phantom.layer_echo, phantom.gel_echo))
-    echo = jnp.where(z_pt > 0.0, 0.0, echo)
+    # Tissue echogenicity and Rayleigh speckle fixed in the (undeformed) phantom frame.
+    in_layer = (z_mat <= 0.0) & (z_mat > -phantom.layer_thickness)
+    gel_echo = jnp.where(in_layer, phantom.layer_echo, phantom.gel_echo)
+    # partial volume over the elevation slice: a wall oblique to the imaging plane is seen
+    # through a beam of width ~ slice_thickness · |n · e_elev|, so lumen and tissue blend over it
+    oblique = jnp.abs(normal @ elev)
+    sigma_wall = WALL_SIGMA + config.slice_thickness * oblique
+    urine_share = 0.5 * jax.scipy.special.erfc(dist / (np.sqrt(2.0) * sigma_wall))
+    echo = urine_share * URINE_ECHO + (1 - urine_share) * gel_echo
+    echo = jnp.where(z_mat > 0.0, 0.0, echo)
     dx_lat = float(u_np[1] - u_np[0])
     dx_ax = float(w_np[1] - w_np[0])
     ka = _gauss_kernel(config.psf_axial / dx_ax)
     kl = _gauss_kernel(config.psf_lateral / dx_lat)
-    seed = _fmix(phantom.speckle_seed + jnp.uint32(0x9E3779B9))
-    sa, sbb = _scatterers(pts, seed, config.speckle_spacing)
-    sa, sbb = _blur(sa, ka, kl), _blur(sbb, ka, kl)
-    # Var of a trilinear blend of iid N(0,1) averages (2/3)^3; the PSF scales it by Σk².
     var = (2.0 / 3.0) ** 3 * float(np.sum(ka**2) * np.sum(kl**2))
-    speckle = jnp.sqrt((sa**2 + sbb**2) / (2 * var)) / np.sqrt(np.pi / 2) * 0.886
+
+    def rayleigh(salt: int) -> jax.Array:
+        seed = _fmix(phantom.speckle_seed + jnp.uint32(salt))
+        sa, sbb = _scatterers(mat, seed, config.speckle_spacing)
+        sa, sbb = _blur(sa, ka, kl), _blur(sbb, ka, kl)
+        return jnp.sqrt((sa**2 + sbb**2) / (2 * var)) / np.sqrt(np.pi / 2) * 0.886
+
+    speckle = rayleigh(0x9E3779B9)
+    noise = rayleigh(0x7F4A7C15)
 
     # Specular echoes: bladder wall and the layer/gel interface, ∝ cos² of the incidence angle,
     # blurred by the slice thickness where the wall is oblique to the imaging plane.
     cos_inc = jnp.abs(jnp.sum(normal * ray, -1))
-    oblique = jnp.abs(normal @ elev)
-    sigma_wall = WALL_SIGMA + config.slice_thickness * oblique
-    wall = (
-        WALL_ECHO
-        * cos_inc**2
-        * (WALL_SIGMA / sigma_wall)
-        * jnp.exp(-0.5 * (dist / sigma_wall) ** 2)
-    )
+    wall = WALL_ECHO * cos_inc**2 * (WALL_SIGMA / sigma_wall) * jnp.exp(
+        -0.5 * (dist / sigma_wall) ** 2)
     wall = wall * (0.6 + 0.4 * jnp.abs(speckle - 0.5))  # a speckled, not painted, wall
-    dz_layer = z_pt + phantom.layer_thickness
+    dz_layer = z_mat + phantom.layer_thickness
     layer_line = jnp.where(
         phantom.layer_thickness > 0,
         LAYER_ECHO_INTERFACE * ray[..., 2] ** 2 * jnp.exp(-0.5 * (dz_layer / 3e-4) ** 2),
@@ -319,57 +412,76 @@ def render(
     )
     lens = 1.5 * jnp.exp(-0.5 * ((seg - 5e-4) / 4e-4) ** 2)  # the bright skin/lens line
 
-    # Coupling of each scan line (element at angle θ) and the force gate.
-    gate = jax.nn.sigmoid((state.force - phantom.min_force) / FORCE_GATE_SOFTNESS)
-    # Coupling depends on θ only: tabulate it on a fine θ grid, then interpolate per pixel.
+    # Coupling of each scan line from the contact pressure (tabulated over θ, interpolated).
     th_grid = jnp.linspace(-config.fan_half_angle, config.fan_half_angle, 129)
-    cpl = jnp.interp(th, th_grid, coupling(state.apex, state.rot, th_grid)) * gate
-    reverb = sum(
-        0.9 * 0.55**n * jnp.exp(-0.5 * ((seg - n * 3.5e-3) / 4e-4) ** 2) for n in range(1, 5)
-    )
-    amp = cpl * (echo * speckle + wall + layer_line + lens) * 10 ** ((tgc_db - loss_db) / 20)
-    amp = amp + (1 - cpl) * reverb * (0.5 + 0.5 * speckle) + 1e-3 * speckle
+    line_c = pressure_coupling(state.apex, state.rot, th_grid, state.normal_force,
+                               phantom.min_force)
+    cpl = jnp.interp(th, th_grid, line_c)
+    reverb = sum(0.9 * 0.55**n * jnp.exp(-0.5 * ((seg - n * 3.5e-3) / 4e-4) ** 2)
+                 for n in range(1, 5))
+    haze = HAZE * jnp.exp(-seg / HAZE_DEPTH)
+    gain_lin = 10 ** ((tgc_db - loss_db) / 20)
+    amp = cpl * (echo * speckle + wall + layer_line + lens) * gain_lin
+    amp = amp + (1 - cpl) * (reverb + haze) * (0.5 + 0.5 * speckle)
+    noise_amp = NOISE_FLOOR * 10 ** (tgc_db / 20)
+    amp = amp + noise_amp * noise
     img = jnp.clip((20 * jnp.log10(amp + 1e-6) + config.gain_db) / config.dynamic_range_db, 0, 1)
     img = jnp.where(fan, img, 0.0).astype(jnp.float32)
 
-    # Ground truth.
-    mask = (inside & fan).astype(jnp.float32)
+    # --- Ground truth from what is imaged.
+    tissue_amp = cpl * gel_echo * 0.886 * gain_lin
+    tissue_disp = (20 * jnp.log10(tissue_amp + 1e-9) + config.gain_db) / config.dynamic_range_db
+    snr_db = 20 * jnp.log10((tissue_amp + 1e-12) / (0.886 * noise_amp))
+    imaged = fan & (cpl >= LINE_COUPLED) & (tissue_disp >= DISPLAY_FLOOR) & (snr_db >= SNR_MIN_DB)
+    # the lumen shows where the slice holds mostly urine (partial volume at oblique walls)
+    raw_mask = (urine_share >= LUMEN_SHARE) & imaged
     px_area = dx_lat * dx_ax
-    a_ref = jnp.pi * jnp.maximum(axes[0], axes[1]) * axes[2]
-    visible = jnp.clip(jnp.sum(mask * cpl) * px_area / a_ref, 0.0, 1.0)
+    area = jnp.sum(raw_mask) * px_area
+
+    ax0 = phantom.effective_axes
+    a_ref = jnp.pi * jnp.maximum(ax0[0], ax0[1]) * ax0[2]
+    a_sec = section_area(centre, axes, rb, state.apex, elev)
+    size = jnp.clip(area / a_ref, 0.0, 1.0)
+    completeness = jnp.where(a_sec > 0, jnp.clip(area / jnp.maximum(a_sec, 1e-9), 0.0, 1.0), 0.0)
+    in_fan = inside & fan
+    dropout = jnp.sum(in_fan & (cpl < LINE_COUPLED)) / jnp.maximum(jnp.sum(in_fan), 1)
+
+    # Wall contrast on the image pixels: lumen vs the tissue band outside the anterior wall
+    # (facing the probe) and outside the posterior wall.
+    lumen = raw_mask & (dist < -CNR_BAND[0])
+    lumen = jnp.where(jnp.sum(lumen) >= CNR_MIN_PIXELS, lumen, raw_mask)
+    band = imaged & ~inside & (dist > CNR_BAND[0]) & (dist < CNR_BAND[1])
+    facing = jnp.sum(normal * ray, -1)
+    cnr_a = _cnr(img, band & (facing < 0), lumen)
+    cnr_p = _cnr(img, band & (facing > 0), lumen)
+    cnr_w = jnp.minimum(cnr_a, cnr_p)
+    appears = (area >= A_APPEAR) & (jnp.maximum(cnr_a, cnr_p) >= CNR_APPEAR)
+    mask = (raw_mask & appears).astype(jnp.float32)
+
+    wall_band = imaged & (jnp.abs(dist) < 1.5e-3)
+    nb = jnp.sum(wall_band)
+    sharp_px = 1.0 / (1.0 + Q_SHARPNESS_GAIN * oblique)
+    sharpness = jnp.where(nb > 0, jnp.sum(jnp.where(wall_band, sharp_px, 0.0))
+                          / jnp.maximum(nb, 1), 0.0)
+
     msum = jnp.sum(mask)
-    # Centring: polar angle of the bladder centroid seen from the apex (x and pitch move it).
     u_c = jnp.sum(mask * uu) / jnp.maximum(msum, 1.0)
     w_c = jnp.sum(mask * ww) / jnp.maximum(msum, 1.0)
-    theta_c = jnp.arctan2(u_c, w_c)
-    centring = jnp.where(msum > 0, jnp.exp(-0.5 * (theta_c / Q_CENTRING_SIGMA) ** 4), 0.0)
-    band = fan & (jnp.abs(dist) < 1.5e-3)
-    nb = jnp.sum(band)
-    sharp_px = 1.0 / (1.0 + Q_SHARPNESS_GAIN * oblique)
-    sharpness = jnp.where(nb > 0, jnp.sum(jnp.where(band, sharp_px, 0.0)) / jnp.maximum(nb, 1), 0.0)
-    contact = jnp.mean(
-        coupling(
-            state.apex, state.rot, jnp.linspace(-config.fan_half_angle, config.fan_half_angle, 32)
-        )
-    )
-    coupled = state.force >= phantom.min_force
-    quality = (
-        _smoothstep(visible, *Q_VISIBLE)
-        * centring
-        * _smoothstep(sharpness, *Q_SHARPNESS)
-        * _smoothstep(contact, *Q_CONTACT)
-    )
-    quality = jnp.where(coupled, jnp.clip(quality, 0.0, 1.0), 0.0).astype(jnp.float32)
-    del h, w
-    return Rendered(
-        img,
-        mask,
-        quality,
-        grade_of(quality, coupled),
-        visible,
-        centring,
-        sharpness,
-        theta_c,
-        contact,
-        coupled,
-    )
+    theta_c = jnp.where(msum > 0, jnp.arctan2(u_c, w_c), 0.0)
+    centring = jnp.exp(-0.5 * (theta_c / CENTRING_SIGMA) ** 2)
+    # in-plane tilt: orientation of the mask's major axis against the image's lateral axis
+    cuu = jnp.sum(mask * (uu - u_c) ** 2)
+    cww = jnp.sum(mask * (ww - w_c) ** 2)
+    cuw = jnp.sum(mask * (uu - u_c) * (ww - w_c))
+    tilt = jnp.where(msum > 0, 0.5 * jnp.arctan2(2 * cuw, cuu - cww), 0.0)
+    tilt_mod = jnp.exp(-0.5 * (tilt / TILT_SIGMA) ** 2)
+
+    score = (_smoothstep(completeness, *Q_COMPLETE) * _smoothstep(size, *Q_SIZE)
+             * _smoothstep(cnr_w, *Q_CNR) * _smoothstep(sharpness, *Q_SHARPNESS)
+             * (1 - CENTRING_WEIGHT * (1 - centring)) * (1 - TILT_WEIGHT * (1 - tilt_mod)))
+    quality = jnp.where(appears, 0.2 + 0.8 * jnp.clip(score, 0.0, 1.0), 0.0).astype(jnp.float32)
+    contact = jnp.mean(line_c)
+    coupled = jnp.any(line_c >= LINE_COUPLED)
+    return Rendered(img, mask, quality, grade_of(quality, appears), size, centring, sharpness,
+                    theta_c, contact, coupled, appears, completeness, cnr_a, cnr_p, dropout, tilt,
+                    a_sec)

@@ -59,6 +59,10 @@ def stage_dirs(config: StudyConfig) -> dict[str, tuple[str, dict]]:
     for s in STAGES:
         d = {k: full[k] for k in STAGE_FIELDS[s]}
         d["upstream"] = {u: out[u][0] for u in UPSTREAM[s]}
+        if s == "dataset":  # a new simulated world invalidates every stage (all are downstream)
+            from jaxus.phantom import SIMULATOR_VERSION
+
+            d["simulator"] = SIMULATOR_VERSION
         out[s] = (f"{s}-{config_hash(d)}", d)
     return out
 
