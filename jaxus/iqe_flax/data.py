@@ -16,7 +16,8 @@ Images are read as 8-bit grayscale (``cv2.IMREAD_GRAYSCALE``; colour files are c
 OpenCV's BGR→gray weights) and become float32 (H, W) = pixel/255 in [0, 1]: the same array the
 simulator renders, so training and in-loop scoring see the same input. The model's
 ``InputConfig`` then replicates gray to 3 channels (USQNet reads 3 channels) and normalises.
-Masks are PNGs (0/1-valued masks: > 0 is foreground; otherwise > 127, e.g. 0/255) or polygon JSON ``{"image", "width", "height", "polygons":
+Masks are PNGs (0/1-valued masks: > 0 is foreground; otherwise > 127, e.g. 0/255) or polygon
+JSON ``{"image", "width", "height", "polygons":
 [[[x, y], ...]]}`` rasterised with ``cv2.fillPoly``. Every failure raises :class:`DatasetError`
 naming the offending file.
 """
