@@ -294,25 +294,16 @@ def run_scan(robot, bo_: OnlineBO, scorer: Callable, out, *, seed: int = 0, resu
 
 def write_report(out, records: list[dict], best: dict | None) -> Path:
     """``report.md``, ``best.png`` (the best image) and ``best_so_far.png`` in ``out``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     out = Path(out)
     q = np.array([_quality(r) for r in records])
     finite = np.where(np.isfinite(q), q, -np.inf)
     best_so_far = np.maximum.accumulate(finite) if len(q) else q
-    fig, ax = plt.subplots(figsize=(5, 3))
-    ax.plot(np.arange(1, len(q) + 1), q, "o", ms=3, color="0.6", label="quality")
-    ax.plot(np.arange(1, len(q) + 1), np.where(np.isfinite(best_so_far), best_so_far, np.nan),
-            color="C3", label="best so far")
-    ax.axhline(0.8, ls=":", color="k", lw=0.8)
-    ax.set(xlabel="evaluation", ylabel="q", ylim=(-0.05, 1.05))
-    ax.legend(loc="lower right", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "best_so_far.png", dpi=120)
-    plt.close(fig)
+    try:
+        import matplotlib
+    except ImportError:  # a dependency, but a bare benchmark machine may lack it: report without plot
+        matplotlib = None
+    if matplotlib is not None:
+        _plot_best_so_far(out / "best_so_far.png", q, best_so_far)
     lines = ["# jaxus scan", "", f"- log: `{out / LOG_NAME}`", f"- evaluations: {len(records)}",
              f"- non-finite qualities (dropped frames): {int(np.sum(~np.isfinite(q)))}",
              f"- evaluations with q > 0.8: {int(np.sum(q > 0.8))}"]
@@ -324,7 +315,27 @@ def write_report(out, records: list[dict], best: dict | None) -> Path:
         if best.get("image"):
             shutil.copyfile(out / best["image"], out / "best.png")
             lines += ["", "![best image](best.png)"]
-    lines += ["", "![best so far](best_so_far.png)", ""]
+    if matplotlib is not None:
+        lines += ["", "![best so far](best_so_far.png)"]
+    lines += [""]
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path
+
+
+def _plot_best_so_far(path: Path, q: np.ndarray, best_so_far: np.ndarray) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3))
+    ax.plot(np.arange(1, len(q) + 1), q, "o", ms=3, color="0.6", label="quality")
+    ax.plot(np.arange(1, len(q) + 1), np.where(np.isfinite(best_so_far), best_so_far, np.nan),
+            color="C3", label="best so far")
+    ax.axhline(0.8, ls=":", color="k", lw=0.8)
+    ax.set(xlabel="evaluation", ylabel="q", ylim=(-0.05, 1.05))
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
