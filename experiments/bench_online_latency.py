@@ -130,7 +130,7 @@ def main():
             bench_iqe("classifier-ssop", 224, args.iqe_repeats),
             bench_iqe("unet", 224, args.iqe_repeats),
             bench_iqe("unet", 224, args.iqe_repeats, width=16),
-            bench_iqe("classifier-ssop", 32, args.iqe_repeats, width=8, stages=(1, 1, 1, 1)),
+            bench_iqe("classifier-ssop", 32, args.iqe_repeats, width=8),
             bench_iqe("unet", 32, args.iqe_repeats, width=8, depth=2),
         ]
         for r in res["iqe"]:
