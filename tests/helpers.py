@@ -1,5 +1,9 @@
 """Shared test helpers: dtype-aware tolerances (as in tinygp's test utilities)."""
 
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -11,3 +15,19 @@ def assert_allclose(actual, desired, rtol=None, atol=None, dtype=None):
     if atol is None:
         atol = 1e-4 if dtype == np.float32 else 1e-8
     np.testing.assert_allclose(actual, np.asarray(desired), rtol=rtol, atol=atol)
+
+
+class FakeScan(NamedTuple):
+    image: jax.Array
+    force: jax.Array
+
+
+def fake_scan(phantom, pose, config):
+    """An analytic stand-in for the simulator: a bright blob whose position follows x and depth the
+    phantom's layer; force = f_z."""
+    h = config.image_size[0]
+    yy, xx = jnp.meshgrid(jnp.linspace(0, 1, h), jnp.linspace(0, 1, h), indexing="ij")
+    cx = 0.5 + 8.0 * pose[0] + pose[5]
+    cy = 0.4 + 10.0 * phantom.layer_thickness + pose[4]
+    img = jnp.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / 0.03) * (0.3 + pose[2] / 25.0)
+    return FakeScan(img.astype(jnp.float32), pose[2])

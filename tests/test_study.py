@@ -11,12 +11,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import fake_scan
 
 from jaxus import bo, deep_kernel
 from jaxus.iqe_flax import estimator
@@ -37,21 +37,6 @@ FAST = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes"
 
 def _compile(fn, *args):
     return jax.jit(fn).lower(*args).compile(compiler_options=FAST)
-
-
-class _FakeScan(NamedTuple):
-    image: jax.Array
-    force: jax.Array
-
-
-def fake_scan(phantom, pose, config):
-    """A bright blob whose position follows x and depth the phantom's layer; force = f_z."""
-    h = config.image_size[0]
-    yy, xx = jnp.meshgrid(jnp.linspace(0, 1, h), jnp.linspace(0, 1, h), indexing="ij")
-    cx = 0.5 + 8.0 * pose[0] + pose[5]
-    cy = 0.4 + 10.0 * phantom.layer_thickness + pose[4]
-    img = jnp.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / 0.03) * (0.3 + pose[2] / 25.0)
-    return _FakeScan(img.astype(jnp.float32), pose[2])
 
 
 @pytest.fixture(scope="module")

@@ -5,12 +5,11 @@ tests rebuild from the public ``bo`` functions as the reference."""
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import fake_scan
 
 from jaxus import bo, objectives, space
 from jaxus.iqe_flax import estimator
@@ -105,20 +104,6 @@ INP = InputConfig(size=S, channels=1, mean=(0.449,), std=(0.226,))
 SC = ScanConfig(image_size=(S, S), physics_steps=5)
 
 
-class _FakeScan(NamedTuple):
-    image: jax.Array
-    force: jax.Array
-
-
-def _fake_scan(phantom, pose, config):
-    h = config.image_size[0]
-    yy, xx = jnp.meshgrid(jnp.linspace(0, 1, h), jnp.linspace(0, 1, h), indexing="ij")
-    cx = 0.5 + 8.0 * pose[0] + pose[5]
-    cy = 0.4 + 10.0 * phantom.layer_thickness + pose[4]
-    img = jnp.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / 0.03) * (0.3 + pose[2] / 25.0)
-    return _FakeScan(img.astype(jnp.float32), pose[2])
-
-
 def _two_phase_study(scan_fn, config, qc_model, qs_model):
     """``make_closed_loop(..., "rbf", ...)`` as it was before issue 14 (design mapped, then
     the BO scan), feedbacks ("qc", "qs"), expectation=True."""
@@ -174,11 +159,11 @@ def tiny_loop():
 
 def test_closed_loop_traces_the_simulator_once_and_matches_the_two_phase_loop(tiny_loop):
     mc, ms, variables, phantoms, keys = tiny_loop
-    scan_fn, calls = _counting(_fake_scan)
+    scan_fn, calls = _counting(fake_scan)
     study = make_closed_loop(SC, CFG, "rbf", mc, ms, expectation=True, scan_fn=scan_fn)
     new = jax.jit(study).lower(keys, phantoms, variables, None).compile(compiler_options=FAST)
     assert len(calls) == 1
-    old_fn = _two_phase_study(_fake_scan, CFG, mc, ms)
+    old_fn = _two_phase_study(fake_scan, CFG, mc, ms)
     old = jax.jit(old_fn).lower(keys, phantoms, variables).compile(compiler_options=FAST)
     tr_new, tr_old = new(keys, phantoms, variables, None), old(keys, phantoms, variables)
     assert tr_new.qualities.shape == (2, 2, 2, CFG.n_total)
