@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 from coldwarm import add_cache_args, cold_warm, emit, setup_cache, timed_compile
 
-from jaxus import deep_kernel
+from jaxus import bo, deep_kernel
 from jaxus.iqe_flax import estimator
 from jaxus.phantom import PHANTOMS, stack_phantoms
 from jaxus.study import config as study_config
@@ -38,7 +38,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", choices=["paper", "quick"], default="paper")
     ap.add_argument("--runs", type=int, default=10, help="runs per (feedback, phantom) cell")
-    ap.add_argument("--kernel", choices=["rbf", "deep"], default="deep")
+    ap.add_argument("--kernel", "--method", dest="kernel", choices=list(bo.METHOD_NAMES),
+                    default="deep", help="a jaxus.bo.METHOD_NAMES method (the paper's rbf, deep)")
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--dtype", default=None, choices=["float32", "bfloat16"],
                     help="IQE compute dtype (default: the preset's; paper: bfloat16)")

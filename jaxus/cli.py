@@ -184,8 +184,12 @@ def _add_study(sub) -> None:
         help="the paper's study end to end (dataset, IQEs, DK, BO runs, report), cached by stage",
     )
     p.add_argument("--out", required=True, help="study directory (stages are cached inside)")
-    p.add_argument("--preset", choices=["quick", "paper"], default="quick",
-                   help="quick: CPU, small images and nets (default); paper: GPU, paper sizes")
+    p.add_argument("--preset", choices=["quick", "paper", "baselines"], default="quick",
+                   help="quick: CPU, small images and nets (default); paper: GPU, paper sizes; "
+                        "baselines: the paper preset with every method, 100 runs per cell")
+    p.add_argument("--methods", default=None, metavar="M1,M2,...",
+                   help="BO methods, comma-separated (default: the preset's; paper: rbf,deep): "
+                        "random, lhs, rbf, ard_rbf, ard_matern52, turbo, deep, dkl")
     p.add_argument("--runs", type=int, default=None, help="BO runs per cell (default: preset's)")
     p.add_argument("--seed", type=int, default=None, help="root seed (default 0)")
     p.add_argument("--steps", type=int, default=None, help="BO steps per run (paper: 50)")
@@ -219,6 +223,8 @@ def _run_study(args) -> int:
             over["runs"] = args.runs
         if args.steps is not None:
             over["n_steps"] = args.steps
+        if args.methods is not None:
+            over["methods"] = tuple(m.strip() for m in args.methods.split(",") if m.strip())
         if args.no_png:
             over["write_png"] = False
         config = preset(args.preset, **over)
@@ -238,6 +244,10 @@ def _run_study(args) -> int:
         pct = "n/a" if pct is None else f"{pct:.1f}%"
         print(f"{fb}: DK has {pct} more HQR samples than RBF ({e['hqr_samples_dk_mean']:.1f} vs "
               f"{e['hqr_samples_rbf_mean']:.1f} per run)")
+    if len(summary.get("methods", [])) > 2:
+        from jaxus.study.report import winners
+
+        print(winners(summary))
     print(f"report: {args.out}/report.md")
     return 0
 

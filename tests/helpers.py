@@ -20,14 +20,15 @@ def assert_allclose(actual, desired, rtol=None, atol=None, dtype=None):
 class FakeScan(NamedTuple):
     image: jax.Array
     force: jax.Array
+    quality: jax.Array
 
 
 def fake_scan(phantom, pose, config):
     """An analytic stand-in for the simulator: a bright blob whose position follows x and depth the
-    phantom's layer; force = f_z."""
+    phantom's layer; force = f_z; quality = the image's peak brightness scaled to [0, 1]."""
     h = config.image_size[0]
     yy, xx = jnp.meshgrid(jnp.linspace(0, 1, h), jnp.linspace(0, 1, h), indexing="ij")
     cx = 0.5 + 8.0 * pose[0] + pose[5]
     cy = 0.4 + 10.0 * phantom.layer_thickness + pose[4]
     img = jnp.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / 0.03) * (0.3 + pose[2] / 25.0)
-    return FakeScan(img.astype(jnp.float32), pose[2])
+    return FakeScan(img.astype(jnp.float32), pose[2], jnp.clip(jnp.max(img) / 1.1, 0.0, 1.0))

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from helpers import fake_scan
 
-from jaxus import bo, deep_kernel
+from jaxus import bo, deep_kernel, space
 from jaxus.iqe_flax import estimator
 from jaxus.iqe_flax.transforms import InputConfig
 from jaxus.phantom import PHANTOMS, ScanConfig, stack_phantoms
@@ -66,10 +66,10 @@ def test_trace_shapes_and_force_gate(loop):
     assert np.all(q[f < fmin] == 0)  # q = 0 below the phantom's contact minimum
 
 
-def _run_alone(loop, cfg, f, p, r):
+def _run_alone(loop, cfg, f, p, r, feedbacks=("qc", "qs"), names=NAMES):
     """The cell's run as one plain ``bo.run`` on the per-pose objective (no batching)."""
-    fb = ("qc", "qs")[f]
-    phantom = PHANTOMS[NAMES[p]]
+    fb = feedbacks[f]
+    phantom = PHANTOMS[names[p]]
 
     def one(key):
         return bo.run(key, lambda pose: loop["objective"](phantom, fb, loop["variables"], pose),
@@ -95,20 +95,50 @@ def test_batched_cell_equals_a_plain_bo_run(loop):
         _assert_same_head(_run_alone(loop, BOC, f, p, r), batched)
 
 
-def test_deep_kernel_rows_use_their_own_feature_map(loop):
-    # two different φ_D (one per feedback): each row's runs must equal bo.run with its own
+@pytest.mark.parametrize("method", ["deep", "dkl"])
+def test_deep_kernel_rows_use_their_own_feature_map(loop, method):
+    # two different φ_D (one per feedback): each row's runs must equal bo.run with its own (for
+    # DKL: its own starting φ_D, fine-tuned within the run)
     mc, ms = loop["models"]
     dks = [deep_kernel.init(jax.random.PRNGKey(s), hidden=(8, 8)) for s in (0, 1)]
-    study = make_closed_loop(SC, BOC, "deep", mc, ms, expectation=True, scan_fn=fake_scan)
+    study = make_closed_loop(SC, BOC, method, mc, ms, expectation=True, scan_fn=fake_scan)
     phantoms = jax.tree.map(lambda a: a[:1], loop["phantoms"])
     keys = loop["keys"][:, :1, :1]
     dk_params = jax.tree.map(lambda *a: jnp.stack(a), *dks)
     tr = _compile(study, keys, phantoms, loop["variables"], dk_params)(
         keys, phantoms, loop["variables"], dk_params)
     for f in (0, 1):
-        cfg = dataclasses.replace(BOC, kernel="deep", deep_kernel_params=dks[f])
+        cfg = bo.method_config(method, BOC, deep_kernel_params=dks[f])
         _assert_same_head(_run_alone(loop, cfg, f, 0, 0),
                           jax.tree.map(lambda a, f=f: a[f, 0, 0], tr))
+
+
+def test_baseline_methods_and_ground_truth_feedback_equal_plain_runs(loop):
+    # TuRBO-1 (its trust region lives in the state: init, acquire and update all need the method's
+    # config) with the simulator's own label as feedback ("gt": no estimator, no force gate)
+    # against bo.run of the same cell; LHS (no GP) against its plan from bo.init
+    mc, ms = loop["models"]
+    phantoms = jax.tree.map(lambda a: a[1:], loop["phantoms"])  # P1, P2
+    keys = loop["keys"][:1, 1:, :1]
+    runs = {}
+    for method in ("turbo", "lhs"):
+        study = make_closed_loop(SC, BOC, method, mc, ms, expectation=True, scan_fn=fake_scan,
+                                 feedbacks=("gt",))
+        runs[method] = _compile(study, keys, phantoms, loop["variables"], None)(
+            keys, phantoms, loop["variables"], None)
+    tr = runs["turbo"]
+    alone = _run_alone(dict(loop, keys=keys), bo.method_config("turbo", BOC), 0, 1, 0, ("gt",),
+                       NAMES[1:])
+    _assert_same_head(alone, jax.tree.map(lambda a: a[0, 1, 0], tr))
+    truth = jax.vmap(jax.vmap(jax.vmap(lambda ph, pose: fake_scan(ph, pose, SC).quality,
+                                       in_axes=(None, 0)), in_axes=(None, 0)), in_axes=(0, 0))(
+        phantoms, tr.poses[0])
+    np.testing.assert_allclose(np.asarray(tr.qualities[0]), np.asarray(truth), rtol=1e-6)
+    lhs = bo.method_config("lhs", BOC)
+    for p in (0, 1):
+        plan = space.from_unit(bo.init(keys[0, p, 0], lhs).method_state, lhs.box)
+        np.testing.assert_allclose(np.asarray(runs["lhs"].poses[0, p, 0]), np.asarray(plan),
+                                   rtol=1e-6)
 
 
 def test_feedback_rows_must_match_the_keys(loop):
@@ -186,13 +216,16 @@ def test_report_contains_headline_numbers(tmp_path):
     q = _synthetic_traces(tmp_path)
     cfg = study_config.preset("quick", runs=6, n_init=2, n_steps=10)
     s = report.write_report(tmp_path, cfg, tmp_path, None, None)
-    cell = {(c["phantom"], c["feedback"], c["kernel"]): c for c in s["cells"]}
+    cell = {(c["phantom"], c["feedback"], c["method"]): c for c in s["cells"]}
     assert len(cell) == 12 and cell[("P0", "qc", "deep")]["n_runs"] == 6
     assert cell[("P2", "qs", "deep")]["median_steps_to_first_hqr"] == 6
     assert cell[("P2", "qs", "deep")]["share_reaching_hqr"] == 1.0
     assert cell[("P2", "qc", "rbf")]["share_reaching_hqr"] == 0.0
     assert cell[("P0", "qc", "rbf")]["share_reaching_hqr"] == 0.5
     assert cell[("P0", "qc", "rbf")]["median_steps_to_first_hqr"] == 9
+    # censored at T + 1 = 13 for the runs that never reach HQR: median of 9, 9, 9, 13, 13, 13
+    assert cell[("P0", "qc", "rbf")]["evals_to_first_hqr_median"] == 11
+    assert cell[("P2", "qc", "rbf")]["evals_to_first_hqr_median"] == 13
     assert cell[("P0", "qc", "deep")]["hqr_samples_mean"] == 7  # evaluations 6..12 of 3..12
     assert "hqr_samples_ci95" in cell[("P0", "qc", "deep")]
     rbf = (q[0, 0, :, :, 2:] > 0.8).sum(-1).mean()
@@ -328,3 +361,86 @@ def test_tiny_study_end_to_end(tmp_path):
     assert len(s["cells"]) == 12 and set(s["feedbacks"]) == {"qc", "qs"}
     again = pipeline.run_study(tmp_path, cfg, log=lambda *a: None)
     assert all(again[k]["cached"] for k in res)
+
+
+def test_config_names_match_the_library():
+    from jaxus.study import loop as study_loop
+
+    assert study_config.METHODS == bo.METHOD_NAMES and study_config.FEEDBACKS == study_loop.FEEDBACKS
+    assert study_config.parse_overrides(["kernels=[\"rbf\", \"turbo\"]"]) == {
+        "methods": ("rbf", "turbo")}  # the field's former name still works
+    for bad, says in (('methods=["rbf", "gp"]', "gp"), ('methods=["rbf", "rbf"]', "repeated"),
+                      ('feedbacks=["qc", "oracle"]', "oracle"), ("xi=-0.1", "xi")):
+        with pytest.raises(ValueError, match=says):
+            study_config.preset("paper", **study_config.parse_overrides([bad]))
+    b, p = (pipeline.stage_dirs(study_config.preset(n)) for n in ("baselines", "paper"))
+    assert all(b[s][0] == p[s][0] for s in ("dataset", "iqe", "dkdata", "dk"))  # stages shared
+
+
+def test_each_method_runs_once_across_studies(tmp_path, monkeypatch):
+    # a study that adds methods to a finished one runs only the new ones; the assembled traces
+    # hold each method's own arrays in the study's order
+    calls = []
+
+    def fake_run(config, method, models, variables, dk_params, phantoms, keys, gt_fn, log):
+        calls.append(method)
+        F, P, R = keys.shape[:3]
+        T = config.n_init + config.n_steps
+        rng = np.random.default_rng(len(method))
+        q = rng.uniform(0, 1, (F, P, R, T))
+        out = {"poses": rng.uniform(0, 1, (F, P, R, T, 6)), "q": q,
+               "best_so_far": np.maximum.accumulate(q, -1), "gt": q, "gt_grade": np.ones(q.shape),
+               "n_nonfinite": np.zeros((F, P, R)), "n_ei_fallbacks": np.zeros((F, P, R)),
+               "n_degenerate_fits": np.zeros((F, P, R))}
+        return out, {"compile_s": 1.0, "run_s": 1.0, "runs": F * P * R, "ground_truth_s": 0.5}
+
+    monkeypatch.setattr(pipeline, "_run_method", fake_run)
+    monkeypatch.setattr(pipeline, "_load_iqes", lambda d: (None, None, {}))
+    monkeypatch.setattr(deep_kernel, "load", lambda path: {"w": jnp.zeros(2)})
+    inputs = {"iqe": tmp_path / "iqe-a", "dk": tmp_path / "dk-b"}
+    first = study_config.preset("quick", runs=3, methods=("rbf", "random"))
+    more = dataclasses.replace(first, methods=("lhs", "rbf", "deep", "random"))
+    for cfg in (first, more):
+        d = tmp_path / pipeline.stage_dirs(cfg)["bo"][0]
+        d.mkdir()
+        pipeline.stage_bo(cfg, d, inputs, log=lambda *a: None)
+    assert calls == ["rbf", "random", "lhs", "deep"]
+    z = np.load(d / "traces.npz")
+    assert list(z["methods"]) == ["lhs", "rbf", "deep", "random"]
+    for i, m in enumerate(z["methods"]):
+        np.testing.assert_array_equal(z["q"][i], fake_run(more, m, *[None] * 4, np.zeros(
+            (2, 3, 3, 2)), None, None)[0]["q"])
+    timing = json.loads((d / "timing.json").read_text())
+    assert timing["rbf"]["cached"] and "cached" not in timing["lhs"]
+    # another budget is another cache entry
+    assert pipeline.method_dir(first, tmp_path, inputs, "rbf") != pipeline.method_dir(
+        dataclasses.replace(first, n_steps=7), tmp_path, inputs, "rbf")
+
+
+def test_methods_table_bootstrap_and_winner(tmp_path):
+    rng = np.random.default_rng(1)
+    K, F, P, R, T, n_init = 3, 1, 2, 200, 20, 5
+    q = rng.uniform(0, 0.79, (K, F, P, R, T))
+    # method 0 ("deep"): ~Binomial(15, 0.6) HQR samples; methods 1, 2: the same law, ~Bin(15, 0.2)
+    for k, p_hqr in ((0, 0.6), (1, 0.2), (2, 0.2)):
+        hit = rng.random((F, P, R, T - n_init)) < p_hqr
+        q[k, :, :, :, n_init:] = np.where(hit, 0.9, q[k, :, :, :, n_init:])
+    s = report.summarise(q, np.maximum.accumulate(q, -1), q, ["deep", "rbf", "turbo"], ["qc"],
+                         ["P0", "P1"], n_init)
+    for c in s["cells"]:
+        hqr = (q[["deep", "rbf", "turbo"].index(c["method"]), 0, ["P0", "P1"].index(c["phantom"]),
+                 :, n_init:] > 0.8).sum(-1)
+        lo, hi = c["boot_ci95"]["hqr_samples_mean"]
+        half = 1.96 * hqr.std(ddof=1) / np.sqrt(R)  # the normal-theory interval, n = 200
+        assert lo < hqr.mean() < hi and abs((hi - lo) / 2 - half) < 0.15 * half
+    for cell, e in s["best_method"].items():
+        assert e["best"] == "deep" and e["tied_with_best"] == [], cell
+    md = report.methods_table(s)
+    assert md.count("| qc | P0 |") == 3 and "[" in md
+    q[2] = q[0]  # "turbo" now draws the same as "deep": tied with it
+    s = report.summarise(q, np.maximum.accumulate(q, -1), q, ["deep", "rbf", "turbo"], ["qc"],
+                         ["P0", "P1"], n_init)
+    for e in s["best_method"].values():
+        assert e["best"] in ("deep", "turbo") and e["tied_with_best"] == [
+            {"deep": "turbo", "turbo": "deep"}[e["best"]]]
+    assert "most HQR samples" in report.winners(s)

@@ -1,4 +1,4 @@
-"""Study configuration: one frozen dataclass, two presets, and per-stage config hashing."""
+"""Study configuration: one frozen dataclass, presets, and per-stage config hashing."""
 
 from __future__ import annotations
 
@@ -7,7 +7,12 @@ import hashlib
 import json
 import math
 
-__all__ = ["StudyConfig", "PRESETS", "preset", "parse_overrides", "config_hash"]
+__all__ = ["StudyConfig", "PRESETS", "METHODS", "FEEDBACKS", "preset", "parse_overrides",
+           "config_hash"]
+
+# = jaxus.bo.METHOD_NAMES and jaxus.study.loop.FEEDBACKS (no jax at import here; a test checks)
+METHODS = ("random", "lhs", "rbf", "ard_rbf", "ard_matern52", "turbo", "deep", "dkl")
+FEEDBACKS = ("qc", "qs", "gt")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,9 +36,13 @@ class StudyConfig:
       qc_expectation: q_c from the expected grade instead of the argmax grade (paper: argmax).
       dk_phantoms, dk_per_phantom: Deep-Kernel data (paper: 600 LHS poses on each of P0 and P1).
       dk_hidden, dk_max_epochs, dk_patience: φ_D training.
-      phantoms, feedbacks, kernels: the study's cells (phantom × feedback × kernel).
+      phantoms, feedbacks, methods: the study's cells (phantom × feedback × method). Feedbacks:
+        "qc", "qs" (the trained estimators) and "gt" (the simulator's own label: an ablation).
+        Methods: ``jaxus.bo.METHOD_NAMES`` — the paper's "rbf" and "deep", and the baselines
+        "random", "lhs", "ard_rbf", "ard_matern52", "turbo", "dkl" (see ``bo.method_config``).
       runs: BO runs per cell (paper: 5).
-      n_steps, n_init, n_candidates, n_starts, ascent_steps: ``BOConfig`` (paper: 50 steps).
+      n_steps, n_init, n_candidates, n_starts, ascent_steps, xi: ``BOConfig`` (paper: 50 steps,
+        ξ = 0.1; the BoTorch-like methods use log-EI without margin whatever ``xi`` is).
       gt_chunk: poses per block when re-scanning the trace poses for the ground truth.
     """
 
@@ -63,22 +72,27 @@ class StudyConfig:
     dk_patience: int = 40
     phantoms: tuple[str, ...] = ("P0", "P1", "P2")
     feedbacks: tuple[str, ...] = ("qc", "qs")
-    kernels: tuple[str, ...] = ("rbf", "deep")
+    methods: tuple[str, ...] = ("rbf", "deep")
     runs: int = 5
     n_steps: int = 50
     n_init: int = 5
     n_candidates: int = 512
     n_starts: int = 8
     ascent_steps: int = 30
+    xi: float = 0.1
     gt_chunk: int = 256
 
     def __post_init__(self):
-        bad = set(self.feedbacks) - {"qc", "qs"}
-        if bad:
-            raise ValueError(f"unknown feedback(s) {sorted(bad)}; use qc, qs")
-        bad = set(self.kernels) - {"rbf", "deep"}
-        if bad:
-            raise ValueError(f"unknown kernel(s) {sorted(bad)}; use rbf, deep")
+        bad = set(self.feedbacks) - set(FEEDBACKS)
+        if bad or not self.feedbacks or len(set(self.feedbacks)) < len(self.feedbacks):
+            raise ValueError(f"feedbacks: unknown, repeated or no feedback(s) {sorted(bad)}; use "
+                             f"some of {', '.join(FEEDBACKS)}")
+        bad = set(self.methods) - set(METHODS)
+        if bad or not self.methods or len(set(self.methods)) < len(self.methods):
+            raise ValueError(f"methods: unknown, repeated or no method(s) {sorted(bad)}; use some "
+                             f"of {', '.join(METHODS)}")
+        if not (math.isfinite(self.xi) and self.xi >= 0):
+            raise ValueError(f"xi must be finite and >= 0, got {self.xi}")
         if self.runs < 1 or self.n_steps < 1 or self.n_init < 1:
             raise ValueError("need runs, n_steps, n_init >= 1")
         from jaxus.phantom.phantoms import PHANTOMS
@@ -134,6 +148,10 @@ PRESETS: dict[str, StudyConfig] = {
     "paper": StudyConfig(preset="paper", classifier=(("dtype", "bfloat16"),),
                          unet=(("dtype", "bfloat16"),)),
 }
+# GPU: every method of the baselines study beside the paper's two, at the paper's sizes, 100 runs
+# per cell (the bootstrap CIs need them); the paper preset's stages are shared (same hashes).
+PRESETS["baselines"] = dataclasses.replace(PRESETS["paper"], preset="baselines", methods=METHODS,
+                                           runs=100)
 
 
 def preset(name: str, **overrides) -> StudyConfig:
@@ -176,6 +194,7 @@ def parse_overrides(items: list[str], base: StudyConfig | None = None) -> dict:
     for item in items:
         key, sep, raw = item.partition("=")
         key = key.strip()
+        key = "methods" if key == "kernels" else key  # the field's name before the baselines
         if not sep or key not in fields:
             raise ValueError(f"--set {item!r}: expected KEY=VALUE with KEY one of "
                              f"{', '.join(sorted(fields))}")

@@ -1,25 +1,28 @@
 """The closed loop as one program: pose → MJX settle → image → IQE → GP/EI, over 50 steps.
 
-``make_closed_loop(..., feedbacks=("qc", "qs"))`` returns a pure function
+``make_closed_loop(..., method, feedbacks=("qc", "qs"))`` returns a pure function
 
     study(keys (F, P, R, 2), phantoms (P,), variables, dk_params (F, ...)) -> bo.Trace
                                                          with leaves (F, P, R, ...)
 
-that ``jax.jit`` compiles once per kernel. It is ``bo.run`` written for a whole batch of runs:
+that ``jax.jit`` compiles once per method. It is ``bo.run`` written for a whole batch of runs:
 every BO step proposes one pose per run of every feedback (F) and phantom (P) (the GP refit and EI
 ``vmap``ped over runs), scans all F × P × R poses in one vmapped simulator call, and scores row f
 with feedback f's estimator only — each image goes through one network, not both — before the
-vmapped update. The Deep Kernel's φ_D parameters (one set per feedback, trained on that feedback's
-scores) are traced arguments. The RBF kernel (6-D poses) and the Deep Kernel (1-D φ_D) have
-different GP feature maps, so each kernel is its own program: two compiles for the whole study
-(plus one for the ground-truth re-scan). Like ``bo.run``, the program is one ``lax.scan`` over the
-5 + 50 evaluations (design points first, chosen by ``lax.cond`` on the step index), so the
-simulator and the estimators are traced and compiled once, not twice.
+vmapped update. ``method`` is a :data:`jaxus.bo.METHOD_NAMES` name (``bo.method_config``): the
+paper's "rbf" and "deep", and the baselines (random search, LHS, ARD RBF / ARD Matérn-5/2 with the
+dimension-scaled prior + log-EI, TuRBO-1, DKL). The Deep Kernel's φ_D parameters (one set per
+feedback, trained on that feedback's scores) are traced arguments (``None`` for the other
+methods). Each method is its own program (static settings; different GP feature maps). Like
+``bo.run``, the program is one ``lax.scan`` over the 5 + 50 evaluations (design points first,
+chosen by ``lax.cond`` on the step index), so the simulator and the estimators are traced and
+compiled once, not twice.
 
-The estimator inside the loop is the trained network (never the ground truth); q is forced to 0
-below the phantom's contact minimum (``qc_with_force``). The ground truth of every evaluated pose
-is recomputed afterwards by :func:`make_ground_truth` (the simulator is deterministic, so a
-re-scan sees exactly the image the loop saw).
+The feedbacks: "qc" and "qs" are the trained estimators (never the ground truth), q forced to 0
+below the phantom's contact minimum (``qc_with_force``); "gt" is the simulator's own label of the
+image (an ablation: BO with a perfect estimator). The ground truth of every evaluated pose is
+recomputed afterwards by :func:`make_ground_truth` (the simulator is deterministic, so a re-scan
+sees exactly the image the loop saw).
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from jaxus.phantom import ScanConfig, scan
 
 __all__ = ["FEEDBACKS", "make_objective", "make_closed_loop", "make_ground_truth"]
 
-FEEDBACKS = ("qc", "qs")
+FEEDBACKS = ("qc", "qs", "gt")  # "gt": the simulator's label (no estimator)
 
 
 def _score(feedback: str, qc_model, qs_model, variables, expectation: bool):
@@ -44,6 +47,8 @@ def _score(feedback: str, qc_model, qs_model, variables, expectation: bool):
         return lambda image: qc_apply(qc_model, variables["qc"], image, expectation)
     if feedback == "qs":
         return lambda image: qs_apply(qs_model, variables["qs"], image)
+    if feedback == "gt":
+        return None  # the scan's own quality (see _quality)
     raise ValueError(f"feedback must be one of {FEEDBACKS}, got {feedback!r}")
 
 
@@ -60,6 +65,8 @@ def make_objective(scan_config: ScanConfig, qc_model, qs_model, expectation: boo
 
     def objective(phantom, feedback, variables, pose):
         s = scan_fn(phantom, pose, scan_config)
+        if feedback == "gt":
+            return s.quality
         q = _score(feedback, qc_model, qs_model, variables, expectation)(s.image)
         return qc_with_force(q, s.force, phantom.min_force)
 
@@ -84,39 +91,41 @@ def _over_cells(fn):
     return cells
 
 
-def make_closed_loop(scan_config: ScanConfig, bo_config: bo.BOConfig, kernel: str, qc_model,
+def make_closed_loop(scan_config: ScanConfig, bo_config: bo.BOConfig, method: str, qc_model,
                      qs_model, expectation: bool = False, scan_fn=scan,
-                     feedbacks: tuple[str, ...] = FEEDBACKS):
-    """The study program for one kernel (see the module docstring for shapes); not yet jitted.
+                     feedbacks: tuple[str, ...] = FEEDBACKS[:2]):
+    """The study program for one method (see the module docstring for shapes); not yet jitted.
 
-    ``feedbacks``: the F rows, in order (static: row f is scored by its own estimator).
-    ``scan_fn``: see :func:`make_objective`.
+    ``bo_config``: the budget and maximiser sizes; ``bo.method_config(method, bo_config)`` adds
+    the method's own settings. ``feedbacks``: the F rows, in order (static: row f is scored by
+    its own estimator). ``scan_fn``: see :func:`make_objective`.
     """
-    if kernel not in ("rbf", "deep"):
-        raise ValueError(f"kernel must be 'rbf' or 'deep', got {kernel!r}")
+    if method not in bo.METHOD_NAMES:
+        raise ValueError(f"method must be one of {bo.METHOD_NAMES}, got {method!r}")
     if unknown := sorted(set(feedbacks) - set(FEEDBACKS)):
         raise ValueError(f"feedback must be one of {FEEDBACKS}, got {unknown}")
-    plain = dataclasses.replace(bo_config, kernel="rbf", deep_kernel_params=None)
+    deep = method in bo.DEEP_KERNELS
+    base = dataclasses.replace(bo_config, deep_kernel_params=None)
+    plain = bo.method_config(method, base) if not deep else None
     dtype = jnp.dtype(bo_config.dtype)
 
     def config(dk):
-        if kernel == "deep":
-            return dataclasses.replace(bo_config, kernel="deep", deep_kernel_params=dk)
-        return plain
+        return bo.method_config(method, base, deep_kernel_params=dk) if deep else plain
 
     def study(keys, phantoms, variables, dk_params):
         F = len(feedbacks)
-        if keys.shape[0] != F or (kernel == "deep" and any(
+        if keys.shape[0] != F or (deep and any(
                 leaf.shape[0] != F for leaf in jax.tree.leaves(dk_params))):
             raise ValueError(f"keys and dk_params need a leading axis of {F} (one row per feedback "
                              f"{feedbacks}); got keys {keys.shape}")
         over = _over_cells
-        if kernel == "rbf":
+        if not deep:
             dk_params = None
         # (P,) phantoms × (P, F·R) poses: two vmap levels, not three (each level re-batches the
         # whole simulator, the biggest traced function); the phantom-only work stays per phantom
         scan_cells = jax.vmap(jax.vmap(scan_fn, in_axes=(None, 0, None)), in_axes=(0, 0, None))
-        scores = [jax.vmap(_score(fb, qc_model, qs_model, variables, expectation))
+        scores = [None if fb == "gt" else
+                  jax.vmap(_score(fb, qc_model, qs_model, variables, expectation))
                   for fb in feedbacks]
 
         def evaluate(poses):  # (F, P, R, d) -> (F, P, R)
@@ -124,14 +133,18 @@ def make_closed_loop(scan_config: ScanConfig, bo_config: bo.BOConfig, kernel: st
             by_phantom = jnp.moveaxis(poses, 1, 0).reshape(P, F * R, -1)
             s = scan_cells(phantoms, by_phantom, scan_config)
             s = jax.tree.map(lambda a: jnp.moveaxis(a.reshape((P, F, R) + a.shape[2:]), 0, 1), s)
-            q = jnp.stack([score(s.image[f].reshape((P * R,) + s.image.shape[3:])).reshape(P, R)
-                           for f, score in enumerate(scores)])
-            return qc_with_force(q, s.force, phantoms.min_force[None, :, None]).astype(dtype)
+            gate = phantoms.min_force[:, None]
+            q = jnp.stack([
+                s.quality[f] if score is None else qc_with_force(
+                    score(s.image[f].reshape((P * R,) + s.image.shape[3:])).reshape(P, R),
+                    s.force[f], gate)
+                for f, score in enumerate(scores)])
+            return q.astype(dtype)
 
-        states = over(lambda dk, k: bo.init(k, plain))(dk_params, keys)
-        design = space.from_unit(states.design, plain.box).astype(dtype)  # (F, P, R, n_init, d)
-        update = over(lambda dk, s, p, q: bo.update(s, p, q, plain))
-        n_init = plain.n_init
+        n_init = bo_config.n_init
+        states = over(lambda dk, k: bo.init(k, config(dk)))(dk_params, keys)
+        design = space.from_unit(states.design, bo_config.box).astype(dtype)  # (F, P, R, n_init, d)
+        update = over(lambda dk, s, p, q: bo.update(s, p, q, config(dk)))
 
         def step(states, i):
             # evaluation i: the design point i for i < n_init, else the EI pose. The predicate
@@ -147,14 +160,14 @@ def make_closed_loop(scan_config: ScanConfig, bo_config: bo.BOConfig, kernel: st
             q = evaluate(poses)
             return update(dk_params, states, poses, q), (poses, q, states.params)
 
-        states, (poses, qs, params) = jax.lax.scan(step, states, jnp.arange(plain.n_total))
+        states, (poses, qs, params) = jax.lax.scan(step, states, jnp.arange(bo_config.n_total))
         q0, qs, poses = qs[:n_init], qs[n_init:], poses[n_init:]
         params = jax.tree.map(lambda a: a[n_init:], params)  # the design steps fit nothing
 
         def steps_last(a):  # (T, F, P, R, ...) -> (F, P, R, T, ...)
             return jnp.moveaxis(a, 0, 3)
 
-        return over(lambda dk, s, d, q0, p, q, th: bo.finish(s, d, q0, p, q, th, plain))(
+        return over(lambda dk, s, d, q0, p, q, th: bo.finish(s, d, q0, p, q, th, config(dk)))(
             dk_params, states, design, steps_last(q0), steps_last(poses), steps_last(qs),
             jax.tree.map(steps_last, params))
 

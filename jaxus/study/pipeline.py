@@ -38,8 +38,8 @@ STAGE_FIELDS = {
     "dkdata": ("seed", "dk_phantoms", "dk_per_phantom", "qc_expectation", "settle",
                "settle_iterations", "physics_steps", "timestep", "image_size"),
     "dk": ("seed", "dk_hidden", "dk_max_epochs", "dk_patience", "feedbacks"),
-    "bo": ("seed", "phantoms", "feedbacks", "kernels", "runs", "n_steps", "n_init", "n_candidates",
-           "n_starts", "ascent_steps", "qc_expectation", "settle", "settle_iterations",
+    "bo": ("seed", "phantoms", "feedbacks", "methods", "runs", "n_steps", "n_init", "n_candidates",
+           "n_starts", "ascent_steps", "xi", "qc_expectation", "settle", "settle_iterations",
            "physics_steps", "timestep", "image_size", "gt_chunk"),
     "report": ("preset",),
 }
@@ -50,6 +50,9 @@ _SEED_OFFSET = {s: i for i, s in enumerate(STAGES)}
 # IQE training checkpoints, one per epoch) resumes from them instead of starting over
 RESUMABLE_SUFFIX = "-checkpoint"
 SCAN_BATCH = 256  # fixed batch of the dataset / DK-data scans (one compile, reused)
+# each method's BO runs are cached on their own (OUT/bo-methods/<method>-<hash>/), so a study that
+# adds a method to a finished one runs only the new method
+METHOD_CACHE = "bo-methods"
 
 
 def stage_dirs(config: StudyConfig) -> dict[str, tuple[str, dict]]:
@@ -80,7 +83,7 @@ def bo_config(config: StudyConfig):
 
     return bo.BOConfig(n_steps=config.n_steps, n_init=config.n_init,
                        n_candidates=config.n_candidates, n_starts=config.n_starts,
-                       ascent_steps=config.ascent_steps)
+                       ascent_steps=config.ascent_steps, xi=config.xi)
 
 
 def _key(config: StudyConfig, stage: str):
@@ -274,60 +277,99 @@ def _cache_outcome(before: dict, after: dict) -> str:
     return "miss" if after["misses"] > before["misses"] else "off"
 
 
-def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None:
-    """All BO runs: one compiled program per kernel, vmapped over feedbacks × phantoms × runs."""
-    from tqdm import tqdm
+def method_dir(config: StudyConfig, out: Path, inputs: dict, method: str) -> Path:
+    """``OUT/bo-methods/<method>-<hash>``: one method's runs, keyed by the BO stage's settings
+    without the method list, the upstream stages and the method."""
+    full = config.to_dict()
+    d = {k: full[k] for k in STAGE_FIELDS["bo"] if k != "methods"}
+    d["upstream"] = {u: Path(inputs[u]).name for u in UPSTREAM["bo"]}
+    d["method"] = method
+    return Path(out) / METHOD_CACHE / f"{method}-{config_hash(d)}"
 
-    from jaxus import compile_cache, deep_kernel
-    from jaxus.phantom import PHANTOMS, stack_phantoms
-    from jaxus.study.loop import make_closed_loop, make_ground_truth
 
-    mc, ms, variables = _load_iqes(inputs["iqe"])
-    dks = [deep_kernel.load(inputs["dk"] / f"dk_{fb}.msgpack") for fb in config.feedbacks]
-    dk_params = jax.tree.map(lambda *a: jnp.stack(a), *dks)
-    phantoms = stack_phantoms([PHANTOMS[p] for p in config.phantoms])
-    F, P, R = len(config.feedbacks), len(config.phantoms), config.runs
-    # common random numbers: the same run keys (so the same initial design) for every kernel
-    keys = jax.random.split(_key(config, "bo"), F * P * R).reshape(F, P, R, -1)
-    sc, bc = scan_config(config), bo_config(config)
-    traces, timing = {}, {}
-    for kernel in tqdm(config.kernels, desc="bo", unit="kernel"):
-        base = make_closed_loop(sc, bc, kernel, mc, ms, config.qc_expectation,
-                                feedbacks=config.feedbacks)
+_TRACE_FIELDS = ("poses", "q", "best_so_far", "gt", "gt_grade", "n_nonfinite", "n_ei_fallbacks",
+                 "n_degenerate_fits")
 
-        hits = compile_cache.stats()
-        t0 = time.perf_counter()
-        lowered = jax.jit(base).trace(keys, phantoms, variables, dk_params).lower()
-        t1 = time.perf_counter()
-        compiled = lowered.compile()
-        t2 = time.perf_counter()
-        tr = jax.block_until_ready(compiled(keys, phantoms, variables, dk_params))
-        t3 = time.perf_counter()
-        cache = _cache_outcome(hits, compile_cache.stats())
-        timing[kernel] = {"compile_s": t2 - t0, "trace_lower_s": t1 - t0, "xla_compile_s": t2 - t1,
-                          "compile_cache": cache, "run_s": t3 - t2, "runs": F * P * R}
-        log(f"bo {kernel}: compile {t2 - t0:.1f} s (trace+lower {t1 - t0:.1f} s, XLA "
-            f"{t2 - t1:.1f} s, {_CACHE_WORDS[cache]}), {F * P * R} runs × {config.n_steps} steps "
-            f"in {t3 - t2:.1f} s")
-        traces[kernel] = tr
-    # ground truth of every evaluated pose (one more compiled program)
-    poses = np.stack([np.asarray(traces[k].poses) for k in config.kernels])  # (K, F, P, R, T, 6)
-    shape = poses.shape[:-1]
-    ph_idx = np.broadcast_to(np.arange(P)[None, None, :, None, None], shape)
+
+def _run_method(config: StudyConfig, method: str, models, variables, dk_params, phantoms, keys,
+                gt_fn, log: Callable) -> tuple[dict, dict]:
+    """One method's closed-loop runs (one compiled program) and the ground truth of every pose:
+    ``({field: (F, P, R, ...) array}, timing)``."""
+    from jaxus import compile_cache
+    from jaxus.study.loop import make_closed_loop
+
+    mc, ms = models
+    F, P, R = keys.shape[:3]
+    base = make_closed_loop(scan_config(config), bo_config(config), method, mc, ms,
+                            config.qc_expectation, feedbacks=config.feedbacks)
+    hits = compile_cache.stats()
     t0 = time.perf_counter()
-    gt_fn = make_ground_truth(sc, chunk=config.gt_chunk)
+    lowered = jax.jit(base).trace(keys, phantoms, variables, dk_params).lower()
+    t1 = time.perf_counter()
+    compiled = lowered.compile()
+    t2 = time.perf_counter()
+    tr = jax.block_until_ready(compiled(keys, phantoms, variables, dk_params))
+    t3 = time.perf_counter()
+    cache = _cache_outcome(hits, compile_cache.stats())
+    log(f"bo {method}: compile {t2 - t0:.1f} s (trace+lower {t1 - t0:.1f} s, XLA "
+        f"{t2 - t1:.1f} s, {_CACHE_WORDS[cache]}), {F * P * R} runs × {config.n_steps} steps "
+        f"in {t3 - t2:.1f} s")
+    poses = np.asarray(tr.poses)  # (F, P, R, T, 6)
+    ph_idx = np.broadcast_to(np.arange(P)[None, :, None, None], poses.shape[:-1])
     gq, gg = gt_fn(phantoms, jnp.asarray(ph_idx.reshape(-1), jnp.int32),
                    jnp.asarray(poses.reshape(-1, 6)))
-    gq = np.asarray(gq).reshape(shape)
-    timing["ground_truth_s"] = time.perf_counter() - t0
-    np.savez(d / "traces.npz",
-             kernels=np.array(config.kernels), feedbacks=np.array(config.feedbacks),
-             phantoms=np.array(config.phantoms), poses=poses,
-             q=np.stack([np.asarray(traces[k].qualities) for k in config.kernels]),
-             best_so_far=np.stack([np.asarray(traces[k].best_so_far) for k in config.kernels]),
-             gt=gq, gt_grade=np.asarray(gg).reshape(shape),
-             n_nonfinite=np.stack([np.asarray(traces[k].n_nonfinite) for k in config.kernels]),
-             n_init=np.array(config.n_init))
+    t4 = time.perf_counter()
+    out = {"poses": poses, "q": np.asarray(tr.qualities), "best_so_far": np.asarray(tr.best_so_far),
+           "gt": np.asarray(gq).reshape(poses.shape[:-1]),
+           "gt_grade": np.asarray(gg).reshape(poses.shape[:-1]),
+           "n_nonfinite": np.asarray(tr.n_nonfinite), "n_ei_fallbacks": np.asarray(tr.n_ei_fallbacks),
+           "n_degenerate_fits": np.asarray(tr.n_degenerate_fits)}
+    timing = {"compile_s": t2 - t0, "trace_lower_s": t1 - t0, "xla_compile_s": t2 - t1,
+              "compile_cache": cache, "run_s": t3 - t2, "runs": F * P * R,
+              "ground_truth_s": t4 - t3}
+    return out, timing
+
+
+def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None:
+    """All BO runs: one compiled program per method, vmapped over feedbacks × phantoms × runs;
+    each method's runs cached in :func:`method_dir` (reused by any study with the same settings)."""
+    from tqdm import tqdm
+
+    from jaxus import bo, deep_kernel
+    from jaxus.phantom import PHANTOMS, stack_phantoms
+    from jaxus.study.loop import make_ground_truth
+
+    mc, ms, variables = _load_iqes(inputs["iqe"])
+    dk_params = None
+    if set(config.methods) & set(bo.DEEP_KERNELS):
+        dks = [deep_kernel.load(inputs["dk"] / f"dk_{fb}.msgpack") for fb in config.feedbacks]
+        dk_params = jax.tree.map(lambda *a: jnp.stack(a), *dks)
+    phantoms = stack_phantoms([PHANTOMS[p] for p in config.phantoms])
+    F, P, R = len(config.feedbacks), len(config.phantoms), config.runs
+    # common random numbers: the same run keys (so the same initial design) for every method
+    keys = jax.random.split(_key(config, "bo"), F * P * R).reshape(F, P, R, -1)
+    gt_fn = make_ground_truth(scan_config(config), chunk=config.gt_chunk)
+    results, timing = {}, {}
+    for method in tqdm(config.methods, desc="bo", unit="method"):
+        md = method_dir(config, d.parent, inputs, method)
+        if (md / "DONE").is_file():
+            with np.load(md / "trace.npz") as z:
+                results[method] = {k: z[k] for k in _TRACE_FIELDS}
+            timing[method] = {**json.loads((md / "timing.json").read_text()), "cached": True}
+            log(f"bo {method}: cached ({md})")
+            continue
+        md.mkdir(parents=True, exist_ok=True)
+        results[method], timing[method] = _run_method(
+            config, method, (mc, ms), variables,
+            dk_params if method in bo.DEEP_KERNELS else None, phantoms, keys, gt_fn, log)
+        np.savez(md / "trace.npz", **results[method])
+        (md / "timing.json").write_text(json.dumps(timing[method], indent=2))
+        (md / "DONE").write_text(json.dumps({"machine": _machine()}))
+    timing["ground_truth_s"] = sum(t["ground_truth_s"] for t in timing.values())
+    np.savez(d / "traces.npz", methods=np.array(config.methods),
+             feedbacks=np.array(config.feedbacks), phantoms=np.array(config.phantoms),
+             n_init=np.array(config.n_init),
+             **{k: np.stack([results[m][k] for m in config.methods]) for k in _TRACE_FIELDS})
     (d / "timing.json").write_text(json.dumps(timing, indent=2))
 
 

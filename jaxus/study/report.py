@@ -1,12 +1,20 @@
-"""The study's numbers and report: per-cell metrics, DK-vs-RBF headline numbers, Markdown/CSV/PNG.
+"""The study's numbers and report: per-cell metrics, DK-vs-RBF headline numbers, the methods
+table, Markdown/CSV/PNG.
 
 Definitions (the paper does not spell them out; these are ours):
 
 * HQR sample: an evaluation with q > 0.8 on the feedback used in the loop (the trained IQE);
-  counted over the ``n_steps`` BO steps (the initial design, which is the same for both kernels
-  by construction, is excluded). ``*_gt`` fields count the simulator's ground truth instead.
+  counted over the ``n_steps`` BO steps (the initial design, which is the same for every method
+  by construction — LHS excepted, whose design is the head of its own hypercube — is excluded).
+  ``*_gt`` fields count the simulator's ground truth instead.
 * steps to first HQR: the 1-based index of the first evaluation with q > 0.8, counting the initial
   design; the median is over the runs that reach HQR (``null`` when none does).
+* evaluations to first HQR (methods table): the same index with runs that never reach HQR counted
+  as ``n_init + n_steps + 1`` (censored), so the median is over all runs.
+* bootstrap 95% CI (methods table): percentile bootstrap of the statistic over the cell's runs
+  (2000 resamples, fixed seed).
+* the best method of a (feedback, phantom): the highest mean HQR samples per run; "tied" are the
+  methods whose bootstrap 95% CI of the difference to the best includes 0.
 * % more HQR samples for DK than RBF (per feedback): 100 · (mean_DK − mean_RBF) / mean_RBF of the
   HQR samples per run, pooled over phantoms; its 95% CI is a percentile bootstrap that resamples
   runs within every cell (2000 resamples, fixed seed).
@@ -60,13 +68,44 @@ def _pct_more(dk: list[np.ndarray], rbf: list[np.ndarray]) -> float | None:
     return None if b == 0 else float(100.0 * (a - b) / b)
 
 
-def summarise(q, best_so_far, gt, kernels, feedbacks, phantoms, n_init: int,
+def _boot(x: np.ndarray, stat, rng, n_boot: int) -> np.ndarray:
+    """(n_boot,) values of ``stat`` (a reduction over axis 1) on resamples of the runs ``x``."""
+    x = np.asarray(x, np.float64)
+    return stat(x[rng.integers(0, len(x), (n_boot, len(x)))], axis=1)
+
+
+def _boot_ci(x, stat, rng, n_boot: int) -> list[float]:
+    b = _boot(x, stat, rng, n_boot)
+    return [float(np.percentile(b, 2.5)), float(np.percentile(b, 97.5))]
+
+
+def _methods_summary(per: dict, methods, feedbacks, phantoms, rng, n_boot: int) -> dict:
+    """Per (feedback, phantom): the best method by mean HQR samples and the methods tied with it
+    (bootstrap 95% CI of the difference of means includes 0)."""
+    out = {}
+    for fb in feedbacks:
+        for ph in phantoms:
+            means = {m: float(per[(m, fb, ph)].mean()) for m in methods}
+            best = max(means, key=means.get)
+            tied = []
+            for m in methods:
+                if m == best:
+                    continue
+                diff = (_boot(per[(best, fb, ph)], np.mean, rng, n_boot)
+                        - _boot(per[(m, fb, ph)], np.mean, rng, n_boot))
+                if np.percentile(diff, 2.5) <= 0.0:
+                    tied.append(m)
+            out[f"{fb}/{ph}"] = {"best": best, "tied_with_best": tied, "hqr_samples_mean": means}
+    return out
+
+
+def summarise(q, best_so_far, gt, methods, feedbacks, phantoms, n_init: int,
               n_boot: int = 2000, seed: int = 0) -> dict:
     """The study's summary from traces.
 
     Args:
       q, best_so_far, gt: (K, F, P, R, T) in-loop qualities, their running max, ground truth.
-      kernels, feedbacks, phantoms: names of the K, F, P axes.
+      methods, feedbacks, phantoms: names of the K, F, P axes.
       n_init: initial-design evaluations at the start of each trace.
 
     Returns:
@@ -75,7 +114,9 @@ def summarise(q, best_so_far, gt, kernels, feedbacks, phantoms, n_init: int,
     q, best_so_far, gt = (np.asarray(a, np.float64) for a in (q, best_so_far, gt))
     cells = []
     per = {}
-    for ki, k in enumerate(kernels):
+    rng = np.random.default_rng(seed)
+    censored = q.shape[-1] + 1
+    for ki, k in enumerate(methods):
         for fi, fb in enumerate(feedbacks):
             for pi, ph in enumerate(phantoms):
                 qq, gg = q[ki, fi, pi], gt[ki, fi, pi]
@@ -86,7 +127,7 @@ def summarise(q, best_so_far, gt, kernels, feedbacks, phantoms, n_init: int,
                 per[(k, fb, ph)] = hqr
                 reached = ~np.isnan(first)
                 c = {
-                    "phantom": ph, "feedback": fb, "kernel": k, "n_runs": int(qq.shape[0]),
+                    "phantom": ph, "feedback": fb, "method": k, "n_runs": int(qq.shape[0]),
                     "hqr_samples_mean": float(hqr.mean()),
                     "hqr_samples_sd": float(hqr.std(ddof=1)) if len(hqr) > 1 else 0.0,
                     "median_steps_to_first_hqr": float(np.median(first[reached])) if reached.any()
@@ -105,10 +146,17 @@ def summarise(q, best_so_far, gt, kernels, feedbacks, phantoms, n_init: int,
                 ci = _mean_ci(final)
                 if ci is not None:
                     c["final_best_ci95"] = [ci[1], ci[2]]
+                evals = np.where(reached, first, censored)
+                c["evals_to_first_hqr_median"] = float(np.median(evals))
+                if len(hqr) >= 5:
+                    c["boot_ci95"] = {
+                        "hqr_samples_mean": _boot_ci(hqr, np.mean, rng, n_boot),
+                        "evals_to_first_hqr_median": _boot_ci(evals, np.median, rng, n_boot),
+                        "final_best_mean": _boot_ci(final, np.mean, rng, n_boot)}
                 cells.append(c)
     fbs = {}
-    rng = np.random.default_rng(seed)
-    if "deep" in kernels and "rbf" in kernels:
+    rng = np.random.default_rng(seed)  # its own stream: the DK-vs-RBF CI does not depend on K
+    if "deep" in methods and "rbf" in methods:
         for fb in feedbacks:
             dk = [per[("deep", fb, ph)] for ph in phantoms]
             rbf = [per[("rbf", fb, ph)] for ph in phantoms]
@@ -127,8 +175,10 @@ def summarise(q, best_so_far, gt, kernels, feedbacks, phantoms, n_init: int,
                     entry["pct_more_hqr_ci95"] = [float(np.percentile(boots, 2.5)),
                                                   float(np.percentile(boots, 97.5))]
             fbs[fb] = entry
+    ranking = (_methods_summary(per, methods, feedbacks, phantoms, rng, n_boot)
+               if len(methods) > 1 and min(len(v) for v in per.values()) >= 5 else {})
     return {"hqr_threshold": HQR, "n_init": int(n_init), "n_steps": int(q.shape[-1] - n_init),
-            "cells": cells, "feedbacks": fbs,
+            "cells": cells, "feedbacks": fbs, "methods": list(methods), "best_method": ranking,
             "definitions": __doc__.split("Definitions", 1)[1].strip()}
 
 
@@ -141,7 +191,7 @@ def _fmt(v, nd=2):
 
 
 def _table(summary: dict) -> str:
-    rows = ["| phantom | feedback | kernel | runs | HQR samples/run | median steps to HQR | "
+    rows = ["| phantom | feedback | method | runs | HQR samples/run | median steps to HQR | "
             "share reaching HQR | final best | HQR samples/run (ground truth) |",
             "|---|---|---|---|---|---|---|---|---|"]
     for c in summary["cells"]:
@@ -149,7 +199,7 @@ def _table(summary: dict) -> str:
         if "hqr_samples_ci95" in c:
             lo, hi = c["hqr_samples_ci95"]
             hq += f" [{lo:.1f}, {hi:.1f}]"
-        rows.append(f"| {c['phantom']} | {c['feedback']} | {c['kernel']} | {c['n_runs']} | {hq} | "
+        rows.append(f"| {c['phantom']} | {c['feedback']} | {c['method']} | {c['n_runs']} | {hq} | "
                     f"{_fmt(c['median_steps_to_first_hqr'], 1)} | "
                     f"{_fmt(c['share_reaching_hqr'])} | {_fmt(c['final_best_mean'], 3)} | "
                     f"{_fmt(c['hqr_samples_gt_mean'], 1)} |")
@@ -168,13 +218,48 @@ def _headline(summary: dict) -> str:
         lines.append(s + f" (paper: {paper})")
     for c in summary["cells"]:
         if c["phantom"] == "P2":
-            lines.append(f"- P2, {c['feedback']}, {c['kernel']}: {c['share_reaching_hqr'] * 100:.0f}% "
+            if c["method"] not in ("deep", "rbf"):
+                continue
+            lines.append(f"- P2, {c['feedback']}, {c['method']}: {c['share_reaching_hqr'] * 100:.0f}% "
                          f"of runs reach HQR (paper: DK 5/5, RBF 3/5)")
     return "\n".join(lines)
 
 
+def _ci(c: dict, key: str, nd: int) -> str:
+    v = _fmt(c[key], nd)
+    if key in c.get("boot_ci95", {}):
+        lo, hi = c["boot_ci95"][key]
+        v += f" [{lo:.{nd}f}, {hi:.{nd}f}]"
+    return v
+
+
+def methods_table(summary: dict) -> str:
+    """Per feedback and phantom, one row per method: HQR samples per run, evaluations to first
+    HQR (median, censored) and final best-so-far, each with its bootstrap 95% CI."""
+    rows = ["| feedback | phantom | method | runs | HQR samples/run [95% CI] | evaluations to first "
+            "HQR, median [95% CI] | share reaching HQR | final best-so-far [95% CI] |",
+            "|---|---|---|---|---|---|---|---|"]
+    for c in sorted(summary["cells"], key=lambda c: (c["feedback"], c["phantom"])):
+        rows.append(f"| {c['feedback']} | {c['phantom']} | {c['method']} | {c['n_runs']} | "
+                    f"{_ci(c, 'hqr_samples_mean', 1)} | {_ci(c, 'evals_to_first_hqr_median', 1)} "
+                    f"| {_fmt(c['share_reaching_hqr'])} | {_ci(c, 'final_best_mean', 3)} |")
+    return "\n".join(rows)
+
+
+def winners(summary: dict) -> str:
+    """One line per (feedback, phantom): the method with the most HQR samples and those tied."""
+    lines = []
+    for cell, e in summary.get("best_method", {}).items():
+        tied = (f"; not distinguishable from it (bootstrap 95% CI of the difference includes 0): "
+                f"{', '.join(e['tied_with_best'])}" if e["tied_with_best"] else
+                "; every other method has fewer (CI of the difference excludes 0)")
+        lines.append(f"- {cell}: most HQR samples per run with **{e['best']}** "
+                     f"({e['hqr_samples_mean'][e['best']]:.1f}){tied}")
+    return "\n".join(lines)
+
+
 def write_csv(path: Path, summary: dict) -> None:
-    keys = [k for k in summary["cells"][0] if not k.endswith("ci95")]
+    keys = [k for k in summary["cells"][0] if not k.endswith("ci95")]  # boot_ci95 too
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(keys + ["hqr_samples_ci95_lo", "hqr_samples_ci95_hi"])
@@ -183,7 +268,13 @@ def write_csv(path: Path, summary: dict) -> None:
             w.writerow([c[k] for k in keys] + ci)
 
 
-def plot_traces(path: Path, q, best, kernels, feedbacks, phantoms, fi: int, title: str) -> None:
+_COLORS = {"deep": "tab:red", "rbf": "tab:blue", "random": "tab:gray", "lhs": "tab:brown",
+           "ard_rbf": "tab:green", "ard_matern52": "tab:olive", "turbo": "tab:purple",
+           "dkl": "tab:orange"}
+_LABELS = {"deep": "DK", "rbf": "RBF"}
+
+
+def plot_traces(path: Path, q, best, methods, feedbacks, phantoms, fi: int, title: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -191,17 +282,17 @@ def plot_traces(path: Path, q, best, kernels, feedbacks, phantoms, fi: int, titl
 
     P = len(phantoms)
     fig, axes = plt.subplots(2, P, figsize=(4 * P, 6), squeeze=False, sharex=True)
-    colors = {"deep": "tab:red", "rbf": "tab:blue"}
     for pi, ph in enumerate(phantoms):
-        for ki, k in enumerate(kernels):
+        for ki, k in enumerate(methods):
             for row, arr in enumerate((q, best)):
                 a = np.asarray(arr[ki, fi, pi], np.float64)
                 a = np.where(np.isfinite(a), a, np.nan)
                 t = np.arange(1, a.shape[-1] + 1)
                 m, s = np.nanmean(a, 0), np.nanstd(a, 0)
                 ax = axes[row, pi]
-                ax.plot(t, m, color=colors.get(k), label="DK" if k == "deep" else "RBF")
-                ax.fill_between(t, m - s, m + s, color=colors.get(k), alpha=0.2)
+                ax.plot(t, m, color=_COLORS.get(k), label=_LABELS.get(k, k))
+                if len(methods) <= 2:  # with more methods the bands hide each other
+                    ax.fill_between(t, m - s, m + s, color=_COLORS.get(k), alpha=0.2)
         axes[0, pi].set_title(f"{ph}")
         axes[0, pi].axhline(HQR, color="gray", ls=":", lw=1)
         axes[1, pi].axhline(HQR, color="gray", ls=":", lw=1)
@@ -250,19 +341,21 @@ def plot_dk(path: Path, dkdata: dict, curves: dict, feedbacks) -> None:
 
 
 def timing_lines(bo_timing: dict) -> list[str]:
-    """One line per kernel of the BO stage's ``timing.json``: compile (cold, or warm from the
+    """One line per method of the BO stage's ``timing.json``: compile (cold, or warm from the
     persistent cache) and run time side by side; older timing files lack the split."""
     words = {"hit": "warm start (cached XLA executable)", "miss": "cold compile",
              "off": "cold compile (cache off)"}
     lines = []
-    for kernel, t in bo_timing.items():
+    for method, t in bo_timing.items():
         if not isinstance(t, dict):
             continue
         kind = words.get(t.get("compile_cache"), "compile")
+        if t.get("cached"):
+            kind = "runs reused from an earlier study (then: " + kind
         split = (f" = trace+lower {t['trace_lower_s']:.1f} + XLA {t['xla_compile_s']:.1f}"
                  if "xla_compile_s" in t else "")
-        lines.append(f"bo {kernel}: {kind} {t['compile_s']:.1f} s{split}; {t['runs']} runs in "
-                     f"{t['run_s']:.1f} s")
+        lines.append(f"bo {method}: {kind} {t['compile_s']:.1f} s{split}; {t['runs']} runs in "
+                     f"{t['run_s']:.1f} s" + (")" if t.get("cached") else ""))
     if "ground_truth_s" in bo_timing:
         lines.append(f"ground-truth re-scan (compile + run): {bo_timing['ground_truth_s']:.1f} s")
     return lines
@@ -273,9 +366,9 @@ def write_report(d: Path, config, bo_dir: Path, dkdata_dir: Path | None, dk_dir:
     """Write summary.json, summary.csv, report.md, fig*.png, traces.npz and config.json into d."""
     d = Path(d)
     z = dict(np.load(Path(bo_dir) / "traces.npz"))
-    kernels, feedbacks, phantoms = (list(map(str, z[k])) for k in ("kernels", "feedbacks",
-                                                                      "phantoms"))
-    summary = summarise(z["q"], z["best_so_far"], z["gt"], kernels, feedbacks, phantoms,
+    methods = list(map(str, z["methods"] if "methods" in z else z["kernels"]))  # older: "kernels"
+    feedbacks, phantoms = (list(map(str, z[k])) for k in ("feedbacks", "phantoms"))
+    summary = summarise(z["q"], z["best_so_far"], z["gt"], methods, feedbacks, phantoms,
                         int(z["n_init"]), seed=config.seed)
     summary["config"] = config.to_dict()
     tfile = Path(bo_dir) / "timing.json"
@@ -289,8 +382,9 @@ def write_report(d: Path, config, bo_dir: Path, dkdata_dir: Path | None, dk_dir:
     figs = []
     for fi, fb in enumerate(feedbacks):
         name = f"fig_{fb}.png"
-        plot_traces(d / name, z["q"], z["best_so_far"], kernels, feedbacks, phantoms, fi,
-                    f"feedback {fb}: DK vs RBF (in-loop IQE quality)")
+        what = "DK vs RBF" if sorted(methods) == ["deep", "rbf"] else ", ".join(methods)
+        plot_traces(d / name, z["q"], z["best_so_far"], methods, feedbacks, phantoms, fi,
+                    f"feedback {fb}: {what} (in-loop quality)")
         figs.append(name)
     if dkdata_dir is not None and dk_dir is not None:
         dkd = dict(np.load(Path(dkdata_dir) / "dkdata.npz"))
@@ -298,10 +392,14 @@ def write_report(d: Path, config, bo_dir: Path, dkdata_dir: Path | None, dk_dir:
         plot_dk(d / "fig4_dk.png", dkd, curves, feedbacks)
         figs.append("fig4_dk.png")
     md = [f"# jaxus study ({config.preset} preset)", "",
-          f"{len(phantoms)} phantoms × {len(feedbacks)} feedbacks × {len(kernels)} kernels, "
+          f"{len(phantoms)} phantoms × {len(feedbacks)} feedbacks × {len(methods)} methods "
+          f"({', '.join(methods)}), "
           f"{config.runs} runs per cell, {config.n_init} initial + {config.n_steps} BO steps, "
           f"{config.image_size}×{config.image_size} images.", "",
-          "## Headline numbers", "", _headline(summary), "", "## Per cell", "", _table(summary), "",
+          "## Headline numbers", "", _headline(summary), ""] + (
+          ["## Methods (bootstrap 95% CIs over runs)", "", winners(summary), "",
+           methods_table(summary), ""] if summary["best_method"] else []) + [
+          "## Per cell", "", _table(summary), "",
           "## Timing (BO stage)", ""] + [f"- {line}" for line in timing_lines(
               summary.get("bo_timing", {}))] + [
           "", "## Figures", ""] + [f"![{f}]({f})" for f in figs] + [
