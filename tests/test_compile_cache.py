@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxus import bo, cli, compile_cache, space
+from jaxus import bo, cli, compile_cache, gp, space
 
 
 @pytest.fixture
@@ -140,3 +140,59 @@ def test_report_timing_lines_say_cold_or_warm():
     assert lines[2] == "ground-truth re-scan (compile + run): 9.3 s"
     assert timing_lines({"rbf": {**{"compile_s": 1.0, "run_s": 1.0, "runs": 1},
                                  "compile_cache": "miss"}})[0].startswith("bo rbf: cold compile")
+
+
+def test_exported_program_loads_without_tracing_and_keys_follow_the_program(cache, monkeypatch):
+    # the second `exported` call deserialises the stored program instead of tracing fn and gives
+    # the same numbers bit for bit, named tuples (jaxus's own pytree types) and all; another key,
+    # another shape or another source file exports anew; a corrupt entry is replaced, not trusted
+    pytest.importorskip("flatbuffers")
+    traced = []
+
+    def program(x, params):
+        traced.append(x.shape)
+        y = _program(_Config(3, 0.5))(x)
+        return bo.TurboState(jnp.sum(y), jnp.argmax(y), jnp.zeros((), jnp.int32), x.shape[0]), \
+            params._replace(log_noise_var=params.log_noise_var + jnp.mean(y))
+
+    x = jnp.linspace(0.1, 1.0, 4)
+    params = gp.init_params()
+    call, how = compile_cache.exported(program, (x, params), key="cfg-a")
+    assert how == "miss" and len(traced) == 1
+    first = jax.jit(call)(x, params)
+    jax.clear_caches()  # a trace would not be served from JAX's in-memory cache either
+    call2, how2 = compile_cache.exported(program, (x, params), key="cfg-a")
+    assert how2 == "hit" and len(traced) == 1  # loaded: fn was not traced again
+    second = jax.jit(call2)(x, params)
+    assert isinstance(second[0], bo.TurboState) and isinstance(second[1], gp.GPParams)
+    jax.tree.map(np.testing.assert_array_equal, first, second)
+    np.testing.assert_allclose(second[0].length, _reference(_Config(3, 0.5), x).sum(), rtol=1e-6)
+    assert compile_cache.exported(program, (x, params), key="cfg-b")[1] == "miss"
+    assert compile_cache.exported(program, (x[:3], params), key="cfg-a")[1] == "miss"
+    monkeypatch.setattr(compile_cache, "source_hash", lambda: "edited")
+    assert compile_cache.exported(program, (x, params), key="cfg-a")[1] == "miss"
+    monkeypatch.undo()
+    for f in (cache / "exported").glob("*.bin"):
+        f.write_bytes(b"not a program")
+    n = len(traced)
+    jax.clear_caches()
+    call3, how3 = compile_cache.exported(program, (x, params), key="cfg-a")
+    assert how3 == "miss" and len(traced) == n + 1
+    jax.tree.map(np.testing.assert_array_equal, first, jax.jit(call3)(x, params))
+    # the study's arguments hold a flax.struct dataclass (the stacked phantoms) and dicts
+    from jaxus.phantom import PHANTOMS, stack_phantoms
+
+    phantoms = stack_phantoms([PHANTOMS["P0"], PHANTOMS["P2"]])
+    fn = lambda ph, v: {"t": ph.layer_thickness * v["w"]}  # noqa: E731
+    args = (phantoms, {"w": jnp.float32(2.0)})
+    assert compile_cache.exported(fn, args, key="ph")[1] == "miss"
+    call4, how4 = compile_cache.exported(fn, args, key="ph")
+    assert how4 == "hit"
+    np.testing.assert_array_equal(jax.jit(call4)(*args)["t"], 2.0 * phantoms.layer_thickness)
+
+
+def test_exported_is_off_without_a_cache_directory():
+    compile_cache.disable()
+    fn = _program(_Config(2, 0.5))
+    call, how = compile_cache.exported(fn, (jnp.ones(3),), key="k")
+    assert how == "off" and call is fn

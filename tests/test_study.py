@@ -382,7 +382,8 @@ def test_each_method_runs_once_across_studies(tmp_path, monkeypatch):
     # hold each method's own arrays in the study's order
     calls = []
 
-    def fake_run(config, method, models, variables, dk_params, phantoms, keys, gt_fn, log):
+    def fake_run(config, method, models, variables, dk_params, phantoms, keys, gt_fn, log,
+                 cache_key=""):
         calls.append(method)
         F, P, R = keys.shape[:3]
         T = config.n_init + config.n_steps

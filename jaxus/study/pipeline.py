@@ -292,9 +292,13 @@ _TRACE_FIELDS = ("poses", "q", "best_so_far", "gt", "gt_grade", "n_nonfinite", "
 
 
 def _run_method(config: StudyConfig, method: str, models, variables, dk_params, phantoms, keys,
-                gt_fn, log: Callable) -> tuple[dict, dict]:
+                gt_fn, log: Callable, cache_key: str = "") -> tuple[dict, dict]:
     """One method's closed-loop runs (one compiled program) and the ground truth of every pose:
-    ``({field: (F, P, R, ...) array}, timing)``."""
+    ``({field: (F, P, R, ...) array}, timing)``.
+
+    With the persistent cache on, the program is also stored as an exported program under
+    ``cache_key`` (the method directory's name: its hash covers every setting the program closes
+    over), so a later study with the same settings loads it without tracing."""
     from jaxus import compile_cache
     from jaxus.study.loop import make_closed_loop
 
@@ -302,16 +306,21 @@ def _run_method(config: StudyConfig, method: str, models, variables, dk_params, 
     F, P, R = keys.shape[:3]
     base = make_closed_loop(scan_config(config), bo_config(config), method, mc, ms,
                             config.qc_expectation, feedbacks=config.feedbacks)
+    args = (keys, phantoms, variables, dk_params)
     hits = compile_cache.stats()
     t0 = time.perf_counter()
-    lowered = jax.jit(base).trace(keys, phantoms, variables, dk_params).lower()
+    call, how = (compile_cache.exported(base, args, key=f"study-bo:{cache_key}") if cache_key
+                 else (base, "off"))
+    lowered = jax.jit(call).trace(*args).lower()
     t1 = time.perf_counter()
     compiled = lowered.compile()
     t2 = time.perf_counter()
-    tr = jax.block_until_ready(compiled(keys, phantoms, variables, dk_params))
+    tr = jax.block_until_ready(compiled(*args))
     t3 = time.perf_counter()
     cache = _cache_outcome(hits, compile_cache.stats())
-    log(f"bo {method}: compile {t2 - t0:.1f} s (trace+lower {t1 - t0:.1f} s, XLA "
+    exp_words = {"hit": "program loaded, not traced", "miss": "program exported",
+                 "off": "not exported"}[how]
+    log(f"bo {method}: compile {t2 - t0:.1f} s (trace+lower {t1 - t0:.1f} s, {exp_words}; XLA "
         f"{t2 - t1:.1f} s, {_CACHE_WORDS[cache]}), {F * P * R} runs × {config.n_steps} steps "
         f"in {t3 - t2:.1f} s")
     poses = np.asarray(tr.poses)  # (F, P, R, T, 6)
@@ -325,7 +334,8 @@ def _run_method(config: StudyConfig, method: str, models, variables, dk_params, 
            "n_nonfinite": np.asarray(tr.n_nonfinite), "n_ei_fallbacks": np.asarray(tr.n_ei_fallbacks),
            "n_degenerate_fits": np.asarray(tr.n_degenerate_fits)}
     timing = {"compile_s": t2 - t0, "trace_lower_s": t1 - t0, "xla_compile_s": t2 - t1,
-              "compile_cache": cache, "run_s": t3 - t2, "runs": F * P * R,
+              "compile_cache": cache, "exported_program": how, "run_s": t3 - t2,
+              "runs": F * P * R,
               "ground_truth_s": t4 - t3}
     return out, timing
 
@@ -361,7 +371,8 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None:
         md.mkdir(parents=True, exist_ok=True)
         results[method], timing[method] = _run_method(
             config, method, (mc, ms), variables,
-            dk_params if method in bo.DEEP_KERNELS else None, phantoms, keys, gt_fn, log)
+            dk_params if method in bo.DEEP_KERNELS else None, phantoms, keys, gt_fn, log,
+            cache_key=md.name)
         np.savez(md / "trace.npz", **results[method])
         (md / "timing.json").write_text(json.dumps(timing[method], indent=2))
         (md / "DONE").write_text(json.dumps({"machine": _machine()}))
