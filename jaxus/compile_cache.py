@@ -265,7 +265,10 @@ def exported(fn, args: tuple, key: str, directory: str | os.PathLike | None = No
     in_types = _node_types(jax.tree.structure(args), {})
     if _register(in_types) is None:
         return fn, "off"
-    exp = export.export(jax.jit(fn))(*args)
+    try:
+        exp = export.export(jax.jit(fn))(*args)
+    except Exception:  # noqa: BLE001 - e.g. a custom call export refuses: plain jit, no caching
+        return fn, "off"
     out_names = _register(_node_types(exp.out_tree, {}))
     if out_names is None:
         return exp.call, "off"

@@ -376,7 +376,8 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None:
         np.savez(md / "trace.npz", **results[method])
         (md / "timing.json").write_text(json.dumps(timing[method], indent=2))
         (md / "DONE").write_text(json.dumps({"machine": _machine()}))
-    timing["ground_truth_s"] = sum(t["ground_truth_s"] for t in timing.values())
+    timing["ground_truth_s"] = sum(t["ground_truth_s"] for t in timing.values()
+                                   if not t.get("cached"))
     np.savez(d / "traces.npz", methods=np.array(config.methods),
              feedbacks=np.array(config.feedbacks), phantoms=np.array(config.phantoms),
              n_init=np.array(config.n_init),
