@@ -34,6 +34,31 @@ from jaxus.study import pipeline
 from jaxus.study.loop import make_closed_loop
 
 
+def build(preset: str, runs: int, kernel: str, steps: int = 50, settle: str = "equilibrium",
+          dtype: str | None = None, seed: int = 0):
+    """The closed-loop study program (not jitted) and its arguments for 2 feedbacks × 3 phantoms
+    × ``runs`` runs, randomly initialised estimators and φ_D: ``(study, (keys, phantoms,
+    variables, dk_params), info)``."""
+    cfg = study_config.preset(preset, n_steps=steps, settle=settle)
+    models = {}
+    for name, kind in (("qc", "classifier-ssop"), ("qs", "unet")):
+        over = pipeline._iqe_overrides(cfg, kind)
+        if dtype:
+            over["dtype"] = dtype
+        models[name] = estimator.build_model(kind, estimator.default_config(kind, **over))
+    mc, ms = models["qc"], models["qs"]
+    variables = {"qc": estimator.init_variables(mc, 0), "qs": estimator.init_variables(ms, 1)}
+    dk = deep_kernel.init(jax.random.PRNGKey(2), hidden=cfg.dk_hidden)
+    dk_params = jax.tree.map(lambda a: jnp.stack([a, a]), dk)
+    phantoms = stack_phantoms([PHANTOMS[p] for p in ("P0", "P1", "P2")])
+    F, P, R = 2, 3, runs
+    keys = jax.random.split(jax.random.PRNGKey(seed), F * P * R).reshape(F, P, R, -1)
+    study = make_closed_loop(pipeline.scan_config(cfg), pipeline.bo_config(cfg), kernel, mc, ms)
+    info = {"preset": preset, "kernel": kernel, "settle": settle, "iqe_dtype": mc.config.dtype,
+            "image_size": cfg.image_size, "cells": "2 feedbacks x 3 phantoms x runs"}
+    return study, (keys, phantoms, variables, dk_params), info
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", choices=["paper", "quick"], default="paper")
@@ -61,22 +86,9 @@ def main(argv=None):
                 json.dump(res, f, indent=2)
         return
     cache_dir = setup_cache(args)
-    cfg = study_config.preset(args.preset, n_steps=args.steps, settle=args.settle)
-    models = {}
-    for name, kind in (("qc", "classifier-ssop"), ("qs", "unet")):
-        over = pipeline._iqe_overrides(cfg, kind)
-        if args.dtype:
-            over["dtype"] = args.dtype
-        models[name] = estimator.build_model(kind, estimator.default_config(kind, **over))
-    mc, ms = models["qc"], models["qs"]
-    variables = {"qc": estimator.init_variables(mc, 0), "qs": estimator.init_variables(ms, 1)}
-    dk = deep_kernel.init(jax.random.PRNGKey(2), hidden=cfg.dk_hidden)
-    dk_params = jax.tree.map(lambda a: jnp.stack([a, a]), dk)
-    phantoms = stack_phantoms([PHANTOMS[p] for p in ("P0", "P1", "P2")])
-    F, P, R = 2, 3, args.runs
-    keys = jax.random.split(jax.random.PRNGKey(0), F * P * R).reshape(F, P, R, -1)
-    study = make_closed_loop(pipeline.scan_config(cfg), pipeline.bo_config(cfg), args.kernel, mc,
-                             ms)
+    study, study_args, info = build(args.preset, args.runs, args.kernel, args.steps, args.settle,
+                                    args.dtype)
+    keys, phantoms, variables, dk_params = study_args
     compiled, ct = timed_compile(study, keys, phantoms, variables, dk_params)
     print(f"compile {ct['total_s']:.1f} s (trace {ct['trace_s']:.1f}, lower {ct['lower_s']:.1f}, "
           f"XLA {ct['compile_s']:.1f}; StableHLO {ct['stablehlo_chars'] / 1e6:.2f} M chars; "
@@ -88,8 +100,8 @@ def main(argv=None):
         tr = jax.block_until_ready(compiled(keys, phantoms, variables, dk_params))
         times.append(time.perf_counter() - t2)
     res = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "kernel": args.kernel,
-           "preset": args.preset, "runs": F * P * R, "steps": args.steps,
-           "dtype": mc.config.dtype, "settle": args.settle,
+           "preset": args.preset, "runs": 6 * args.runs, "steps": args.steps,
+           "dtype": info["iqe_dtype"], "settle": args.settle,
            "compile_s": ct["total_s"], "compile": ct, "cache_dir": cache_dir, "run_s": times,
            "finite": None if tr is None else bool(jnp.all(jnp.isfinite(tr.qualities)))}
     emit(res)

@@ -25,6 +25,7 @@ import platform
 import time
 from pathlib import Path
 
+import botorch_loop
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -89,13 +90,7 @@ def check_against_botorch(names: list[str]) -> dict:
 
 def botorch_run(name: str, design: np.ndarray, n_steps: int, seed: int) -> tuple[float, float]:
     import torch
-    from botorch.acquisition import LogExpectedImprovement
-    from botorch.fit import fit_gpytorch_mll
-    from botorch.models import SingleTaskGP
-    from botorch.optim import optimize_acqf
-    from gpytorch.mlls import ExactMarginalLogLikelihood
 
-    torch.manual_seed(seed)
     f = objectives.ANALYTIC[name]
     quality = jax.jit(jax.vmap(_unit_objective(name)))
 
@@ -103,17 +98,9 @@ def botorch_run(name: str, design: np.ndarray, n_steps: int, seed: int) -> tuple
         with jax.enable_x64(True):
             return torch.tensor(np.asarray(quality(jnp.asarray(u.numpy()))), dtype=torch.float64)[:, None]
 
-    bounds = torch.stack([torch.zeros(D), torch.ones(D)]).double()
-    x = torch.tensor(design, dtype=torch.float64)
-    y = evaluate(x)
     t0 = time.perf_counter()
-    for _ in range(n_steps):
-        model = SingleTaskGP(x, y)
-        fit_gpytorch_mll(ExactMarginalLogLikelihood(model.likelihood, model))
-        acqf = LogExpectedImprovement(model, best_f=y.max())
-        cand, _ = optimize_acqf(acqf, bounds=bounds, q=1, num_restarts=10, raw_samples=512)
-        x = torch.cat([x, cand])
-        y = torch.cat([y, evaluate(cand)])
+    _, y, _ = botorch_loop.run(evaluate, design, n_steps, botorch_loop.default_model,
+                               botorch_loop.log_ei, seed=seed)
     return float(-y.max()) - f.minimum, time.perf_counter() - t0
 
 
