@@ -74,7 +74,7 @@ def _hartmann_torch(u):
 
 
 def part_jaxus(args, save) -> dict:
-    specs = [{"kind": "gpei", "runs": r, "steps": args.steps, "seed": args.seed,
+    specs = [{"kind": "gpei", "runs": r, "steps": args.steps, "seed": args.seed, "config": "default",
               "repeats": bench_scaling.repeats_for(r, args.steps, args.repeats),
               "compile_cpus": args.compile_cpus or args.cpus, "run_cpus": args.cpus}
              for r in args.sizes]
@@ -98,7 +98,8 @@ def part_botorch(args, save) -> dict:
     out = {"torch": torch.__version__, "botorch": botorch.__version__,
            "threads": torch.get_num_threads(), "cuda_available": torch.cuda.is_available(),
            "quality_runs_keys": args.quality_runs, "devices": {}}
-    designs = _designs(args.seed, args.quality_runs, args.botorch_runs)
+    first = args.botorch_first
+    designs = _designs(args.seed, args.quality_runs, first + args.botorch_runs)
     t_part = time.perf_counter()
     for dev in args.botorch_devices:
         if dev == "cuda" and not torch.cuda.is_available():
@@ -107,7 +108,7 @@ def part_botorch(args, save) -> dict:
         runs = []
         out["devices"][dev] = {"device_name": torch.cuda.get_device_name() if dev == "cuda" else
                                "cpu", "runs": runs}
-        for i in range(args.botorch_runs):
+        for i in range(first, first + args.botorch_runs):
             left = None if args.max_seconds is None else args.max_seconds - (time.perf_counter() - t_part)
             if left is not None and left <= 0:
                 break
@@ -199,11 +200,6 @@ def _botorch_online(ns, repeats, device: str) -> dict:
     return {"device": device, "threads": torch_.get_num_threads(), "at": res}
 
 
-ONLINE_CONFIGS = {
-    "default": {},
-}
-
-
 def part_online(args, save) -> dict:
     import jax
 
@@ -211,7 +207,8 @@ def part_online(args, save) -> dict:
            "load_avg_at_start": os.getloadavg(), "jaxus": {}, "botorch": {}}
     if "jaxus" in args.online_libs:
         for name in args.online_configs:
-            out["jaxus"][name] = _jaxus_online(args.online_n, args.online_repeats, ONLINE_CONFIGS[name])
+            out["jaxus"][name] = _jaxus_online(args.online_n, args.online_repeats,
+                                               bench_scaling.config_overrides(name))
             for n, v in out["jaxus"][name]["at"].items():
                 print(f"jaxus ({jax.default_backend()}, {name}) propose with {n:2d} obs: "
                       f"{v['propose_ms']:.1f} ms (fit {v['fit_ms']:.1f} ms)", flush=True)
@@ -246,11 +243,13 @@ def report(parts: list[dict], steps: int = 50) -> tuple[dict, str]:
     """Merge part JSONs; the Markdown table of speed and quality (and online latency)."""
     merged: dict = {"parts": parts}
     points = [p for part in parts for p in part.get("jaxus", {}).get("points", []) if "run_s_min" in p]
-    bot = {}
+    bot: dict = {}  # device -> {"runs": [...]}, pooled over the part files (one per process)
     for part in parts:
         for dev, d in part.get("botorch", {}).get("devices", {}).items():
             if d.get("runs"):
-                bot[dev] = d
+                bot.setdefault(dev, {"runs": [], "threads": []})
+                bot[dev]["runs"] += d["runs"]
+                bot[dev]["threads"].append(part["botorch"].get("threads"))
     rows = ["| library | runs | seconds (compile + run) | s per run | runs per s | jaxus speed-up | "
             "final best q | HQR per run | simple regret |", "|---|---|---|---|---|---|---|---|---|"]
     bot_rate = {}
@@ -265,7 +264,8 @@ def report(parts: list[dict], steps: int = 50) -> tuple[dict, str]:
                     f"{q['simple_regret']['mean']:.3f} |")
         for dev, rate in bot_rate.items():
             if rate:
-                rows.append(f"| BoTorch {dev} (extrapolated from {len(bot[dev]['runs'])} run(s)) | "
+                rows.append(f"| BoTorch {dev} {bot[dev]['threads'][0]} thread(s) (extrapolated from "
+                            f"{len(bot[dev]['runs'])} run(s)) | "
                             f"{p['runs']} | {p['runs'] / rate:.4g} | {1 / rate:.3g} | {rate:.3g} | "
                             f"{p['runs_per_s'] / rate:.3g}× | | | |")
     for dev, d in bot.items():
@@ -274,12 +274,15 @@ def report(parts: list[dict], steps: int = 50) -> tuple[dict, str]:
             b = np.array([r["quality"]["final_best"]["mean"] for r in done])
             h = np.array([r["quality"]["hqr_per_run"]["mean"] for r in done])
             g = np.array([r["quality"]["simple_regret"]["mean"] for r in done])
-            ref = [p for p in points if p["runs"] >= len(done)]
+            idx = [r["run"] for r in done]
+            # run keys are prefix-consistent (split(key, R)[i] does not depend on R), so run i of
+            # any jaxus size > i started from the design BoTorch's run i started from
+            ref = [p for p in points if p["runs"] > max(idx)]
             same = ""
             if ref:
                 p = min(ref, key=lambda p: p["runs"])
-                jb = p["quality"]["per_run_final_best"][: len(done)]
-                same = f" (jaxus on the same {len(done)} run keys: final best {np.mean(jb):.3f})"
+                jb = np.asarray(p["quality"]["per_run_final_best"])[idx]
+                same = f" (jaxus on the same run keys {idx}: final best {np.mean(jb):.3f})"
             rows.append(f"| BoTorch {dev}, measured{same} | {len(done)} | | | | | {b.mean():.3f} | "
                         f"{h.mean():.1f} | {g.mean():.3f} |")
     table = "\n".join(rows)
@@ -311,13 +314,15 @@ def main(argv=None):
     ap.add_argument("--quality-runs", type=int, default=60,
                     help="BoTorch run i uses the key of run i of a jaxus study of this many runs")
     ap.add_argument("--botorch-runs", type=int, default=2)
+    ap.add_argument("--botorch-first", type=int, default=0, help="index of the first BoTorch run key")
     ap.add_argument("--botorch-devices", nargs="*", default=["cpu", "cuda"], choices=["cpu", "cuda"])
     ap.add_argument("--botorch-threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--online-n", type=int, nargs="*", default=[5, 15, 30, 55])
     ap.add_argument("--online-repeats", type=int, default=30, help="jaxus proposes per n")
     ap.add_argument("--botorch-online-repeats", type=int, default=3)
     ap.add_argument("--online-libs", nargs="*", default=["jaxus", "botorch"])
-    ap.add_argument("--online-configs", nargs="*", default=["default"], choices=sorted(ONLINE_CONFIGS))
+    ap.add_argument("--online-configs", nargs="*", default=["default"], choices=["default", "fast"],
+                    help="jaxus configs (bench_scaling.config_overrides)")
     ap.add_argument("--cpus", default=None, help="pin the jaxus runs to these CPUs (e.g. 0-3)")
     ap.add_argument("--compile-cpus", default=None, help="where the jaxus sizes compile (default: --cpus)")
     ap.add_argument("--max-seconds", type=float, default=None,

@@ -98,15 +98,31 @@ def quality(qualities) -> dict:
             "per_run_regret": regret[:100].tolist()}
 
 
-def _gpei(runs: int, steps: int, seed: int):
+def config_overrides(name: str) -> dict:
+    """BOConfig overrides of a named GP-EI config: "default" (BOConfig's defaults, the committed
+    study's) or "fast" (a cheaper online propose: 5 L-BFGS iterations instead of 10, EI maximised
+    by 4 × 20 Adam steps instead of 8 × 30; same model and acquisition)."""
+    from jaxus import gp
+
+    configs = {"default": {}, "fast": {"fit": gp.FitConfig(num_iters=5), "n_starts": 4, "ascent_steps": 20}}
+    if name not in configs:
+        raise ValueError(f"config must be one of {sorted(configs)}, got {name!r}")
+    return configs[name]
+
+
+def _gpei(runs: int, steps: int, seed: int, config: str = "default"):
+    import dataclasses
+
     import jax
 
     from jaxus import bo, objectives
 
-    cfg = bo.BOConfig(n_steps=steps)
+    over = config_overrides(config)
+    cfg = dataclasses.replace(bo.BOConfig(n_steps=steps), **over)
     keys = jax.random.split(jax.random.PRNGKey(seed), runs)
     study = jax.vmap(lambda k: bo.run(k, objectives.hartmann6_quality, cfg))
-    return study, (keys,), {"config": "BOConfig(n_steps=steps): isotropic RBF, EI xi=0.1, float32"}
+    return study, (keys,), {"bo_config": f"BOConfig(n_steps={steps}) + {over}: isotropic RBF, EI xi=0.1, "
+                                         "float32"}
 
 
 def _closed_loop(runs: int, steps: int, seed: int, preset: str, kernel: str):
@@ -128,7 +144,8 @@ def point(spec: dict) -> dict:
     _pin(_cpus(spec.get("compile_cpus")))
     t_start = time.perf_counter()
     if spec["kind"] == "gpei":
-        fn, args, info = _gpei(spec["runs"], spec["steps"], spec.get("seed", 0))
+        fn, args, info = _gpei(spec["runs"], spec["steps"], spec.get("seed", 0),
+                               spec.get("config", "default"))
     else:
         fn, args, info = _closed_loop(spec["runs"], spec["steps"], spec.get("seed", 0),
                                       spec.get("preset", "quick"), spec.get("kernel", "rbf"))
@@ -220,7 +237,7 @@ def run_points(specs: list[dict], jobs: int = 1, max_seconds: float | None = Non
 
 
 def _line(r: dict) -> str:
-    head = f"{r['kind']:6s} {r['runs']:6d} runs x {r['steps']:3d} steps"
+    head = f"{r['kind']:6s} {r.get('config', '')} {r['runs']:6d} runs x {r['steps']:3d} steps"
     if "run_s_min" not in r:
         return f"{head}: {r.get('skipped') or r.get('failed')} {r.get('stderr_tail', '')[-500:]}"
     peak = r.get("peak_bytes_in_use")
@@ -252,9 +269,11 @@ def specs_for(args) -> list[dict]:
     s = []
     base = args.gpei_steps[0] if args.gpei_steps else 50
     for r in args.gpei_runs:
-        s.append({"kind": "gpei", "runs": r, "steps": base, "repeats": args.repeats})
+        s.append({"kind": "gpei", "runs": r, "steps": base, "repeats": args.repeats,
+                  "config": args.gpei_config})
     for st in args.gpei_steps[1:]:
-        s.append({"kind": "gpei", "runs": args.gpei_steps_runs, "steps": st, "repeats": args.repeats})
+        s.append({"kind": "gpei", "runs": args.gpei_steps_runs, "steps": st, "repeats": args.repeats,
+                  "config": args.gpei_config})
     lbase = args.loop_steps[0] if args.loop_steps else 50
     for r in args.loop_runs:
         s.append({"kind": "loop", "runs": r, "steps": lbase, "repeats": args.repeats,
@@ -275,6 +294,8 @@ def main(argv=None):
     ap.add_argument("--gpei-steps", type=int, nargs="*", default=[50, 100, 200],
                     help="first: the steps of the runs axis; the others at --gpei-steps-runs runs")
     ap.add_argument("--gpei-steps-runs", type=int, default=1000)
+    ap.add_argument("--gpei-config", default="default", choices=["default", "fast"],
+                    help="BOConfig overrides (config_overrides): default, or the faster online one")
     ap.add_argument("--loop-runs", type=int, nargs="*", default=[6, 60, 1002],
                     help="closed-loop runs (multiples of 6: 2 feedbacks × 3 phantoms)")
     ap.add_argument("--loop-steps", type=int, nargs="*", default=[50, 100])

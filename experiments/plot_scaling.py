@@ -5,7 +5,8 @@
 Writes ``scaling_runs.png`` (run time, compile time and peak device memory against the number of
 runs at the base number of steps, log axes) and ``scaling_steps.png`` (the same against the
 number of steps at a fixed number of runs), one line per kind (GP-EI, closed loop). Points from
-several files are pooled (the same point measured twice: the last file wins).
+several files are pooled (the same point measured twice: the last file wins); only the default
+BOConfig's GP-EI points are drawn.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ def load_points(paths) -> list[dict]:
         for part in d.get("parts", []):
             pts += part.get("jaxus", {}).get("points", [])
         for p in pts:
-            if "run_s_min" in p:
+            if "run_s_min" in p and p.get("config", "default") == "default":
                 found[(p["kind"], p["runs"], p["steps"], p.get("preset"))] = p
     return list(found.values())
 
