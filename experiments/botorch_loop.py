@@ -29,7 +29,7 @@ def default_model(x, y):
     """BoTorch's default model: ``SingleTaskGP(x, y)`` (ARD RBF, dimension-scaled prior)."""
     from botorch.models import SingleTaskGP
 
-    return SingleTaskGP(x, y)
+    return SingleTaskGP(x, y).to(x)  # .to: every module on x's device and dtype
 
 
 def isotropic_rbf_model(x, y):
@@ -38,7 +38,7 @@ def isotropic_rbf_model(x, y):
     from botorch.models import SingleTaskGP
     from gpytorch.kernels import RBFKernel, ScaleKernel
 
-    return SingleTaskGP(x, y, covar_module=ScaleKernel(RBFKernel()))
+    return SingleTaskGP(x, y, covar_module=ScaleKernel(RBFKernel())).to(x)
 
 
 def log_ei(model, y):
