@@ -2,7 +2,9 @@
 # One device call (issue 12, parts 1-2): jaxus beside BoTorch on the same BO problem, and the
 # scaling curves of GP-EI and of the closed loop (quick preset). Expected about 5 minutes on one
 # H100 (not yet measured there); the timeouts bound it to about 6 minutes.
-# Every part writes its JSON under OUTDIR as soon as it finishes (a cut-off call keeps them).
+# Every part writes its JSON as soon as it finishes, in a work directory packed every 20 s into
+# OUTDIR/botorch_scaling.tar.gz (the device returns at most 8 files; a cut-off call keeps the
+# last pack); at the end OUTDIR also gets table.md, bench_botorch.json and the PNGs.
 #
 # Cores (16): 0-3 the process holding the GPU (runs take turns through one lock file), 4-9 the
 # cold compiles, 10-13 BoTorch on the CPU (4 runs side by side, one process of 1 thread per core),
@@ -12,10 +14,14 @@
 # needed by the closed loop only):
 #   bash experiments/gpu_botorch_scaling.sh "$OUT"
 set -u
-out=${1:?output dir}
-mkdir -p "$out"
+final=${1:?output dir}
+mkdir -p "$final"
+out=$(mktemp -d)
+pack() { tar czf "$final/botorch_scaling.tar.gz.tmp" -C "$out" . && mv "$final/botorch_scaling.tar.gz.tmp" "$final/botorch_scaling.tar.gz"; }
+( while sleep 20; do pack; done ) &
+packer=$!
 export PYTHONPATH=${PYTHONPATH:-/tmp/site:$PWD} PYTHONUNBUFFERED=1
-export JAXUS_BENCH_LOCK=$out/.device.lock XLA_PYTHON_CLIENT_PREALLOCATE=false
+export JAXUS_BENCH_LOCK=$out/device.lock XLA_PYTHON_CLIENT_PREALLOCATE=false
 E=experiments
 # sizes and cores; a dry run on a 2-core CPU (what was tested, ~25 min under load):
 #   STEPS=3 SIZES="1 2" GPEI_RUNS=3 GPEI_STEPS="3 4" GPEI_STEPS_RUNS=2 LOOP_RUNS=6 LOOP_STEPS="2 3" \
@@ -30,15 +36,18 @@ t0=$(date +%s)
   python -c "import jax, torch, botorch; print('jax', jax.__version__, jax.devices()); print('torch', torch.__version__, torch.cuda.is_available(), 'botorch', botorch.__version__)"; } > "$out/machine.txt" 2>&1
 
 # CPU side, in parallel with the GPU parts
+cpu_jobs=()
 for i in $(seq 0 $((BOTORCH_PROCS - 1))); do  # one BoTorch run per process and core, in parallel
   core=$(( ${C_BOTORCH%-*} + i % (${C_BOTORCH#*-} - ${C_BOTORCH%-*} + 1) ))
   JAX_PLATFORMS=cpu timeout $((300 * T)) taskset -c $core python $E/bench_botorch.py --parts botorch \
     --steps "$STEPS" --botorch-devices cpu --botorch-first "$i" --botorch-runs 1 --botorch-threads 1 \
     --max-seconds $((270 * T)) --out "$out/botorch_cpu_$i.json" > "$out/botorch_cpu_$i.log" 2>&1 &
+  cpu_jobs+=($!)
 done
 JAX_PLATFORMS=cpu timeout $((300 * T)) taskset -c "$C_CPU2" python $E/bench_botorch.py --parts online --online-configs default fast \
   --botorch-devices cpu --botorch-threads 2 --online-repeats "${ONLINE_REPEATS:-30}" --botorch-online-repeats "${BOTORCH_ONLINE_REPEATS:-3}" \
   --out "$out/cpu2_online.json" > "$out/cpu2_online.log" 2>&1 &
+cpu_jobs+=($!)
 
 # GPU: the closed loop (2 compiles at a time) beside the GP-EI sizes
 timeout $((230 * T)) python $E/bench_scaling.py --gpei-runs --gpei-steps --loop-runs $LOOP_RUNS \
@@ -61,7 +70,7 @@ timeout $((65 * T)) taskset -c "$C_RUN" python $E/bench_botorch.py --parts botor
   --steps "$STEPS" --botorch-runs 1 --max-seconds $((40 * T)) --out "$out/botorch_cuda.json" > "$out/botorch_cuda.log" 2>&1
 timeout $((55 * T)) taskset -c "$C_RUN" python $E/bench_botorch.py --parts online --online-configs default fast --botorch-devices cuda \
   --online-repeats "${ONLINE_REPEATS:-30}" --botorch-online-repeats "${BOTORCH_ONLINE_REPEATS:-3}" --out "$out/gpu_online.json" > "$out/gpu_online.log" 2>&1
-wait
+wait "${cpu_jobs[@]}"
 
 python $E/bench_botorch.py --report "$out"/jaxus_sizes.json "$out"/botorch_cpu_*.json \
   "$out"/botorch_cuda.json "$out"/cpu2_online.json "$out"/gpu_online.json \
@@ -69,5 +78,8 @@ python $E/bench_botorch.py --report "$out"/jaxus_sizes.json "$out"/botorch_cpu_*
 python $E/plot_scaling.py "$out"/jaxus_sizes.json "$out"/scaling_gpei.json "$out"/scaling_loop.json \
   --out "$out" >> "$out/table.md" 2>&1
 echo "total $(( $(date +%s) - t0 )) s" >> "$out/table.md"
+kill $packer 2>/dev/null
+pack
+cp "$out"/table.md "$out"/bench_botorch.json "$out"/*.png "$final"/ 2>/dev/null
 cat "$out/table.md"
 tail -n 4 "$out"/*.log
