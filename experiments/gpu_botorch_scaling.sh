@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One device call (issue 12, parts 1-2): jaxus beside BoTorch on the same BO problem, and the
-# scaling curves of GP-EI and of the closed loop (quick preset). Expected about 5 minutes on one
-# H100 (not yet measured there); the timeouts bound it to about 6 minutes.
+# scaling curves of GP-EI and of the closed loop (quick preset). Expected 5-6 minutes on one
+# H100 (not yet measured there); the timeouts bound it to 6 minutes (345 s).
 # Every part writes its JSON as soon as it finishes, in a work directory packed every 20 s into
 # OUTDIR/botorch_scaling.tar.gz (the device returns at most 8 files; a cut-off call keeps the
 # last pack); at the end OUTDIR also gets table.md, bench_botorch.json and the PNGs.
@@ -65,11 +65,11 @@ loop=$!
 wait $loop
 echo "parallel phase done at $(( $(date +%s) - t0 )) s" >> "$out/gpei.log"
 
-# GPU alone: BoTorch on CUDA (one run, cut at 40 s and extrapolated), then online on the GPU
-timeout $((65 * T)) taskset -c "$C_RUN" python $E/bench_botorch.py --parts botorch --botorch-devices cuda \
-  --steps "$STEPS" --botorch-runs 1 --max-seconds $((40 * T)) --out "$out/botorch_cuda.json" > "$out/botorch_cuda.log" 2>&1
-timeout $((55 * T)) taskset -c "$C_RUN" python $E/bench_botorch.py --parts online --online-configs default fast --botorch-devices cuda \
-  --online-repeats "${ONLINE_REPEATS:-30}" --botorch-online-repeats "${BOTORCH_ONLINE_REPEATS:-3}" --out "$out/gpu_online.json" > "$out/gpu_online.log" 2>&1
+# GPU alone: BoTorch on CUDA (one run, cut at 30 s and extrapolated), then online on the GPU
+timeout $((50 * T)) taskset -c "$C_RUN" python $E/bench_botorch.py --parts botorch --botorch-devices cuda \
+  --steps "$STEPS" --botorch-runs 1 --max-seconds $((30 * T)) --out "$out/botorch_cuda.json" > "$out/botorch_cuda.log" 2>&1
+timeout $((50 * T)) taskset -c "$C_RUN" python $E/bench_botorch.py --parts online --online-configs default fast --botorch-devices cuda \
+  --online-repeats "${ONLINE_REPEATS:-30}" --botorch-online-repeats "${BOTORCH_ONLINE_REPEATS:-2}" --out "$out/gpu_online.json" > "$out/gpu_online.log" 2>&1
 wait "${cpu_jobs[@]}"
 
 python $E/bench_botorch.py --report "$out"/jaxus_sizes.json "$out"/botorch_cpu_*.json \
