@@ -2,9 +2,9 @@
 # One GPU job for the study on the current simulated world (issues 11 and 15) and, if time is left,
 # the benchmarks beside BoTorch (issue 12) and the closed loop's cold/warm compile (issue 14).
 #   1. the paper study: `jaxus study --preset paper --runs 100` (DK vs RBF × q_c/q_s × P0/P1/P2)
-#   2. the baselines study on the same cached stages: `--preset baselines` (every method of
+#   2. BENCH_CMD (word-split) with an output directory, e.g. experiments/gpu_botorch_scaling.sh
+#   3. the baselines study on the same cached stages: `--preset baselines` (every method of
 #      jaxus.bo.METHOD_NAMES; rbf and deep are reused from step 1 through the per-method cache)
-#   3. BENCH_CMD (word-split), e.g. the BoTorch side-by-side benchmark
 #   4. the paper-size closed loop (60 DK runs) cold compile, then a warm start from the cache
 #   5. with ABLATIONS=1, the ablations of issue 11 on the same cached stages, most telling first:
 #      feedback = the simulator's ground truth; φ_D trained on 100 / 300 poses (600 = step 1's
@@ -45,12 +45,12 @@ run_study() {  # NAME ARGS...: one study into $study, its report copied to $out/
 run_study paper --preset paper --runs 100 || exit $?
 cp "$study"/dk-*/curves.npz "$study"/dkdata-*/dkdata.npz "$out/" 2>/dev/null
 for q in qc qs; do cp "$study"/iqe-*/$q/meta.json "$out/iqe_${q}_meta.json" 2>/dev/null; done
-run_study baselines --preset baselines --runs 100
 if [ -n "${BENCH_CMD:-}" ]; then
   mkdir -p "$out/bench"
   # shellcheck disable=SC2086
   ( $BENCH_CMD "$out/bench" ) 2>&1 | quiet | tee "$out/bench/bench.log"
 fi
+run_study baselines --preset baselines --runs 100
 mkdir -p "$out/compile"
 timeout 240 python3 experiments/bench_closed_loop.py --runs 10 --kernel deep --repeats 2 \
   --cold-warm --out "$out/compile/closed_loop_coldwarm.json" 2>&1 | quiet | tee "$out/compile/log"
