@@ -240,9 +240,10 @@ def _run_study(args) -> int:
     for line in timing_lines(summary.get("bo_timing", {})):
         print(f"  {line}")
     for fb, e in summary["feedbacks"].items():
-        pct = e["pct_more_hqr_dk_vs_rbf"]
-        pct = "n/a" if pct is None else f"{pct:.1f}%"
-        print(f"{fb}: DK has {pct} more HQR samples than RBF ({e['hqr_samples_dk_mean']:.1f} vs "
+        from jaxus.study.report import more_or_fewer
+
+        print(f"{fb}: DK has {more_or_fewer(e['pct_more_hqr_dk_vs_rbf'])} HQR samples than RBF "
+              f"({e['hqr_samples_dk_mean']:.1f} vs "
               f"{e['hqr_samples_rbf_mean']:.1f} per run)")
     if len(summary.get("methods", [])) > 2:
         from jaxus.study.report import winners

@@ -206,10 +206,17 @@ def _table(summary: dict) -> str:
     return "\n".join(rows)
 
 
+def more_or_fewer(pct: float | None) -> str:
+    """"12.3% more" / "4.5% fewer" / "n/a% more" for a signed percentage."""
+    if pct is None:
+        return "n/a% more"
+    return f"{pct:.1f}% more" if pct >= 0 else f"{-pct:.1f}% fewer"
+
+
 def _headline(summary: dict) -> str:
     lines = []
     for fb, e in summary["feedbacks"].items():
-        s = f"- {fb}: DK has {_fmt(e['pct_more_hqr_dk_vs_rbf'], 1)}% more HQR samples than RBF " \
+        s = f"- {fb}: DK has {more_or_fewer(e['pct_more_hqr_dk_vs_rbf'])} HQR samples than RBF " \
             f"({e['hqr_samples_dk_mean']:.1f} vs {e['hqr_samples_rbf_mean']:.1f} per run)"
         if "pct_more_hqr_ci95" in e:
             lo, hi = e["pct_more_hqr_ci95"]
