@@ -1,0 +1,112 @@
+"""jaxus.sharding: the study's run axis split over devices.
+
+The closed-loop test runs ``tests/sharded_closed_loop.py`` in a fresh process with 4 simulated CPU
+devices (``--xla_force_host_platform_device_count`` must be set before JAX starts its backend,
+so it cannot be set inside this pytest process without changing every other test), and checks
+its results here against the one-device program of the same process.
+
+What "equal" means (measured on XLA:CPU, jax 0.10): the per-device program of a 4-way
+partitioned module is compiled for 2 runs, not 6, and XLA fuses it slightly differently (417 vs
+419 fusions in the compiled HLO), so float32 results move by rounding. The initial design and the
+counters are bit-identical; the first BO step agrees to ~1e-4 in the pose and ~1e-6 in q; BO then
+amplifies that rounding as it amplifies any (EI's argmax flips to another candidate), so later
+steps are not compared — the same tolerance rule as tests/test_study.py's batched-vs-alone check.
+Bit-identical are the real runs whatever the padding holds.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxus import sharding
+
+HERE = os.path.dirname(__file__)
+N_INIT = 2  # tests/sharded_closed_loop.py's BOConfig
+
+
+@pytest.fixture(scope="module")
+def four_devices(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sharded")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [os.path.dirname(HERE), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)}
+    env.pop("XLA_FLAGS", None)
+    proc = subprocess.run([sys.executable, os.path.join(HERE, "sharded_closed_loop.py"), str(out)],
+                          env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    info = json.loads((out / "sharding.json").read_text())
+    z = np.load(out / "result.npz")
+    res = {name: {leaf: z[f"{name}/{i}"] for i, leaf in enumerate(info["leaves"])}
+           for name in ("one_device", "sharded", "sharded_padded", "sharded_other_padding")}
+    return info, res
+
+
+def test_sharded_output_is_split_over_four_devices(four_devices):
+    info, res = four_devices
+    assert info["runs"] == 6 and info["padded"] == 8  # 6 runs padded to 2 per device
+    assert info["spec"] == [None, None, "runs"] and not info["fully_replicated"]
+    shards = sorted(info["shards"], key=lambda s: s["start"])
+    assert sorted(s["device"] for s in shards) == [0, 1, 2, 3]
+    assert [(s["start"], s["stop"]) for s in shards] == [(0, 2), (2, 4), (4, 6), (6, 8)]
+    assert all(s["shape"][2] == 2 for s in shards)
+    assert res["sharded_padded"][".qualities"].shape[2] == 8
+    assert res["sharded"][".qualities"].shape == res["one_device"][".qualities"].shape
+
+
+def test_sharded_closed_loop_equals_one_device(four_devices):
+    _, res = four_devices
+    one, sh = res["one_device"], res["sharded"]
+    head = N_INIT + 1
+    # the design is computed from the keys alone: bit-identical, and so are its qualities
+    np.testing.assert_array_equal(sh[".poses"][..., :N_INIT, :], one[".poses"][..., :N_INIT, :])
+    np.testing.assert_array_equal(sh[".qualities"][..., :N_INIT], one[".qualities"][..., :N_INIT])
+    # the first BO step: float32 rounding of a differently fused program
+    np.testing.assert_allclose(sh[".poses"][..., :head, :], one[".poses"][..., :head, :],
+                               rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(sh[".qualities"][..., :head], one[".qualities"][..., :head],
+                               atol=1e-5)
+    np.testing.assert_allclose(sh[".params.log_lengthscale"][..., :1],
+                               one[".params.log_lengthscale"][..., :1], rtol=1e-4, atol=1e-5)
+    for leaf in (".n_nonfinite", ".n_degenerate_fits", ".n_ei_fallbacks"):
+        np.testing.assert_array_equal(sh[leaf], one[leaf])
+    # the padded slots recompute run 0 (their key is run 0's): a check that device 3 really ran
+    pad = res["sharded_padded"]
+    np.testing.assert_array_equal(pad[".poses"][:, :, 6:, :N_INIT], one[".poses"][:, :, :1, :N_INIT]
+                                  .repeat(2, axis=2))
+
+
+def test_padding_does_not_change_the_real_runs(four_devices):
+    _, res = four_devices
+    for leaf, a in res["sharded"].items():
+        np.testing.assert_array_equal(res["sharded_other_padding"][leaf], a, err_msg=leaf)
+
+
+# ----------------------------------------------------------------------------------------------
+# in this process (one CPU device)
+
+def test_pad_and_cut_runs():
+    x = {"k": np.arange(2 * 3 * 2).reshape(2, 3, 2), "v": jnp.arange(3.0)[None]}
+    p = sharding.pad_runs({"k": x["k"]}, 1, 4)["k"]
+    assert p.shape == (2, 4, 2)
+    np.testing.assert_array_equal(p[:, :3], x["k"])
+    np.testing.assert_array_equal(p[:, 3], x["k"][:, 0])  # padding repeats run 0
+    np.testing.assert_array_equal(sharding.cut_runs({"k": p}, 1, 3)["k"], x["k"])
+    assert [sharding.padded_size(r, 4) for r in (1, 4, 5, 8, 9)] == [4, 4, 8, 8, 12]
+    with pytest.raises(ValueError, match="cannot pad 3 runs down to 2"):
+        sharding.pad_runs(x["k"], 1, 2)
+
+
+def test_bad_arguments_are_refused_clearly():
+    with pytest.raises(ValueError, match=r"need 1 <= devices <= 1"):
+        sharding.run_mesh(2)
+    mesh = sharding.run_mesh()
+    with pytest.raises(ValueError, match="disagree on the number of runs"):
+        sharding.prepare((np.zeros((3, 2)), np.zeros((4,))), (0, 0), mesh)
+    with pytest.raises(ValueError, match="no argument with a run axis"):
+        sharding.prepare((np.zeros(3),), (None,), mesh)
