@@ -6,6 +6,7 @@ final best-so-far against random search with the same budget, and the latency of
 
     python experiments/bench_bo.py --runs 60 1000 --steps 50
     python experiments/bench_bo.py --runs 60 --cold-warm    # cold compile, then warm start
+    python experiments/bench_bo.py --runs 10000 --devices 0  # runs sharded over all devices
 
 The persistent compilation cache is on (``--no-compile-cache`` to compile from scratch); every
 compile line says whether it was a cache hit. ``--cold-warm`` runs the benchmark twice in fresh
@@ -25,7 +26,7 @@ import jax
 import numpy as np
 from coldwarm import add_cache_args, cold_warm, emit, setup_cache, timed_compile
 
-from jaxus import bo, objectives, space
+from jaxus import bo, objectives, sharding, space
 
 
 def _time(fn, *args, repeats=3):
@@ -39,15 +40,26 @@ def _time(fn, *args, repeats=3):
     return compile_s, float(np.median(times)), compiled(*args)
 
 
-def bench_runs(runs: int, cfg: bo.BOConfig, repeats: int) -> dict:
+def bench_runs(runs: int, cfg: bo.BOConfig, repeats: int, devices: int | None = None) -> dict:
+    """``devices``: shard the runs over the first N devices (``jaxus.sharding``; runs padded to a
+    multiple of N, the padding cut off); None: one device, unsharded."""
     keys = jax.random.split(jax.random.PRNGKey(0), runs)
     study = jax.vmap(lambda k: bo.run(k, objectives.hartmann6_quality, cfg))
+    padded = runs
+    if devices is not None:
+        mesh = sharding.run_mesh(devices)
+        study = sharding.shard_runs(study, mesh, in_axes=(0,), out_axis=0)
+        (keys,), _ = sharding.prepare((keys,), (0,), mesh)
+        padded = keys.shape[0]
     compile_s, run_s, trace = _time(study, keys, repeats=repeats)
+    trace = sharding.cut_runs(sharding.to_host(trace), 0, runs)
     rand = jax.vmap(lambda k: jax.vmap(objectives.hartmann6_quality)(space.uniform(k, cfg.n_total)))(
         jax.random.split(jax.random.PRNGKey(1), runs)
     )
     return {
         "runs": runs,
+        "devices": 1 if devices is None else devices,
+        "padded_runs": padded,
         "steps": cfg.n_steps,
         "compile_s": compile_s["total_s"],
         "compile": compile_s,
@@ -78,6 +90,8 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--propose-obs", type=int, default=55, help="0 to skip the latency benchmark")
+    ap.add_argument("--devices", type=int, default=None,
+                    help="shard the runs over the first N devices (0: all); default unsharded")
     ap.add_argument("--out", help="write the results as JSON here")
     add_cache_args(ap)
     args = ap.parse_args(argv)
@@ -110,10 +124,11 @@ def main(argv=None):
         print(f"propose with {r['n_obs']} observations: {r['propose_ms']} ms "
               f"(compile {r['compile_s']} s, cache hits {r['compile']['cache_hits']})", flush=True)
     for runs in args.runs:
-        r = bench_runs(runs, cfg, args.repeats)
+        r = bench_runs(runs, cfg, args.repeats,
+                       len(jax.devices()) if args.devices == 0 else args.devices)
         info["results"].append(r)
         print(
-            f"{runs:5d} runs x {r['steps']} steps: run {r['run_s']:.3f} s "
+            f"{runs:5d} runs x {r['steps']} steps on {r['devices']} device(s): run {r['run_s']:.3f} s "
             f"({r['runs_per_s']:.1f} runs/s), compile {r['compile_s']:.1f} s (cache hits "
             f"{r['compile']['cache_hits']}); final best "
             f"BO {r['bo_final_best_mean']:.3f} vs random {r['random_final_best_mean']:.3f}",

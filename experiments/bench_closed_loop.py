@@ -13,6 +13,12 @@ directory: the first compiles from scratch, the second is a user's second run.
 ``--preset quick`` times the quick preset's loop instead (32-px images, tiny estimators, its EI
 maximiser), e.g. on a CPU: ``--preset quick --runs 5 --settle dynamic`` against the default
 settle.
+
+``--devices N`` shards the run axis over the first N devices (``jaxus.sharding``; 0 = all), e.g.
+on a CPU with simulated devices:
+``XLA_FLAGS=--xla_force_host_platform_device_count=4 python experiments/bench_closed_loop.py
+--preset quick --simulator analytic --runs 6 --devices 4``. Scaling curves over 1, 2, 4, 8
+devices: ``experiments/bench_sharding.py``.
 """
 
 from __future__ import annotations
@@ -21,17 +27,51 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 from coldwarm import add_cache_args, cold_warm, emit, setup_cache, timed_compile
 
-from jaxus import deep_kernel
+from jaxus import deep_kernel, sharding
 from jaxus.iqe_flax import estimator
 from jaxus.phantom import PHANTOMS, stack_phantoms
 from jaxus.study import config as study_config
 from jaxus.study import pipeline
 from jaxus.study.loop import make_closed_loop
+
+IN_AXES = (2, None, None, None)  # keys (F, P, R, 2) split on R; the rest replicated
+
+
+def build(preset: str, kernel: str, steps: int, runs: int, dtype: str | None = None,
+          settle: str = "equilibrium", simulator: str = "mjx"):
+    """``(study, (keys (2, 3, runs, 2), phantoms, variables, dk_params), qc model)``: the
+    closed loop of ``jaxus study --preset PRESET`` for feedbacks (qc, qs) × phantoms P0-P2, with
+    randomly initialised estimators and φ_D. ``simulator="analytic"``: the tests' analytic
+    stand-in for MJX (tests/helpers.fake_scan; a cheap compile for CPU checks of the plumbing)."""
+    cfg = study_config.preset(preset, n_steps=steps, settle=settle)
+    models = {}
+    for name, kind in (("qc", "classifier-ssop"), ("qs", "unet")):
+        over = pipeline._iqe_overrides(cfg, kind)
+        if dtype:
+            over["dtype"] = dtype
+        models[name] = estimator.build_model(kind, estimator.default_config(kind, **over))
+    mc, ms = models["qc"], models["qs"]
+    variables = {"qc": estimator.init_variables(mc, 0), "qs": estimator.init_variables(ms, 1)}
+    dk = deep_kernel.init(jax.random.PRNGKey(2), hidden=cfg.dk_hidden)
+    dk_params = jax.tree.map(lambda a: jnp.stack([a, a]), dk)
+    phantoms = stack_phantoms([PHANTOMS[p] for p in ("P0", "P1", "P2")])
+    F, P, R = 2, 3, runs
+    keys = jax.random.split(jax.random.PRNGKey(0), F * P * R).reshape(F, P, R, -1)
+    extra = {}
+    if simulator == "analytic":
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+        from helpers import fake_scan
+
+        extra["scan_fn"] = fake_scan
+    study = make_closed_loop(pipeline.scan_config(cfg), pipeline.bo_config(cfg), kernel, mc, ms,
+                             **extra)
+    return study, (keys, phantoms, variables, dk_params), mc
 
 
 def main(argv=None):
@@ -46,6 +86,11 @@ def main(argv=None):
                     help="MJX settle: the root search (default) or the preset's time steps")
     ap.add_argument("--repeats", type=int, default=2,
                     help="timed runs after the compile (0: time the compile only)")
+    ap.add_argument("--devices", type=int, default=None,
+                    help="shard the run axis over the first N devices (0: all; default: no "
+                         "sharding, one device as before); runs are padded to a multiple of N")
+    ap.add_argument("--simulator", choices=["mjx", "analytic"], default="mjx",
+                    help="analytic: the tests' stand-in for MJX (plumbing checks on a CPU)")
     ap.add_argument("--out")
     add_cache_args(ap)
     args = ap.parse_args(argv)
@@ -61,22 +106,14 @@ def main(argv=None):
                 json.dump(res, f, indent=2)
         return
     cache_dir = setup_cache(args)
-    cfg = study_config.preset(args.preset, n_steps=args.steps, settle=args.settle)
-    models = {}
-    for name, kind in (("qc", "classifier-ssop"), ("qs", "unet")):
-        over = pipeline._iqe_overrides(cfg, kind)
-        if args.dtype:
-            over["dtype"] = args.dtype
-        models[name] = estimator.build_model(kind, estimator.default_config(kind, **over))
-    mc, ms = models["qc"], models["qs"]
-    variables = {"qc": estimator.init_variables(mc, 0), "qs": estimator.init_variables(ms, 1)}
-    dk = deep_kernel.init(jax.random.PRNGKey(2), hidden=cfg.dk_hidden)
-    dk_params = jax.tree.map(lambda a: jnp.stack([a, a]), dk)
-    phantoms = stack_phantoms([PHANTOMS[p] for p in ("P0", "P1", "P2")])
-    F, P, R = 2, 3, args.runs
-    keys = jax.random.split(jax.random.PRNGKey(0), F * P * R).reshape(F, P, R, -1)
-    study = make_closed_loop(pipeline.scan_config(cfg), pipeline.bo_config(cfg), args.kernel, mc,
-                             ms)
+    study, inputs, mc = build(args.preset, args.kernel, args.steps, args.runs, args.dtype,
+                              args.settle, args.simulator)
+    keys, phantoms, variables, dk_params = inputs
+    n_dev = len(jax.devices()) if args.devices == 0 else args.devices
+    if args.devices is not None:  # sharded: the run axis split over n_dev devices
+        mesh = sharding.run_mesh(n_dev)
+        study = sharding.shard_runs(study, mesh, IN_AXES, out_axis=2)
+        (keys, phantoms, variables, dk_params), _ = sharding.prepare(inputs, IN_AXES, mesh)
     compiled, ct = timed_compile(study, keys, phantoms, variables, dk_params)
     print(f"compile {ct['total_s']:.1f} s (trace {ct['trace_s']:.1f}, lower {ct['lower_s']:.1f}, "
           f"XLA {ct['compile_s']:.1f}; StableHLO {ct['stablehlo_chars'] / 1e6:.2f} M chars; "
@@ -87,8 +124,11 @@ def main(argv=None):
         t2 = time.perf_counter()
         tr = jax.block_until_ready(compiled(keys, phantoms, variables, dk_params))
         times.append(time.perf_counter() - t2)
+    F, P = keys.shape[:2]
     res = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "kernel": args.kernel,
-           "preset": args.preset, "runs": F * P * R, "steps": args.steps,
+           "preset": args.preset, "runs": F * P * args.runs, "steps": args.steps,
+           "devices": 1 if args.devices is None else n_dev, "padded_runs": F * P * keys.shape[2],
+           "simulator": args.simulator,
            "dtype": mc.config.dtype, "settle": args.settle,
            "compile_s": ct["total_s"], "compile": ct, "cache_dir": cache_dir, "run_s": times,
            "finite": None if tr is None else bool(jnp.all(jnp.isfinite(tr.qualities)))}

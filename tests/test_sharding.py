@@ -110,3 +110,42 @@ def test_bad_arguments_are_refused_clearly():
         sharding.prepare((np.zeros((3, 2)), np.zeros((4,))), (0, 0), mesh)
     with pytest.raises(ValueError, match="no argument with a run axis"):
         sharding.prepare((np.zeros(3),), (None,), mesh)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_share_one_mesh(tmp_path):
+    # the multi-host path on one machine: jax.distributed.initialize in two processes with two
+    # CPU devices each; the mesh spans all four, each process holds its own shards and
+    # to_host gathers the whole result onto both
+    import jax
+
+    from jaxus import objectives, space
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [os.path.dirname(HERE), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)}
+    env.pop("XLA_FLAGS", None)
+    port = str(_free_port())
+    procs = [subprocess.Popen([sys.executable, os.path.join(HERE, "sharded_two_processes.py"),
+                               str(i), port, str(tmp_path)], env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True) for i in (0, 1)]
+    logs = [p.communicate(timeout=300)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], "\n".join(log[-3000:] for log in logs)
+    got = [json.loads((tmp_path / f"process{i}.json").read_text()) for i in (0, 1)]
+    for i, g in enumerate(got):
+        assert (g["process_index"], g["process_count"]) == (i, 2)
+        assert (g["global_devices"], g["local_devices"]) == (4, 2)
+        assert not g["fully_addressable"]
+    assert got[0]["local_shard_rows"] == [[0, 2], [2, 4]]
+    assert got[1]["local_shard_rows"] == [[4, 6], [6, 8]]
+    assert got[0]["result"] == got[1]["result"]  # both processes hold the gathered result
+    keys = jax.random.split(jax.random.PRNGKey(11), 6)
+    ref = 2.0 * jax.vmap(lambda k: jax.vmap(objectives.hartmann6_quality)(space.uniform(k, 8)))(keys)
+    np.testing.assert_allclose(np.array(got[0]["result"], np.float32), np.asarray(ref),
+                               rtol=1e-6, atol=1e-7)
