@@ -35,7 +35,8 @@ import time
 def _args(argv):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", choices=["paper", "quick"], default="paper")
-    ap.add_argument("--kernel", choices=["rbf", "deep"], default="deep")
+    ap.add_argument("--kernel", "--method", dest="kernel", default="deep",
+                    help="a jaxus.bo.METHOD_NAMES method (the paper's rbf, deep)")
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--settle", default="equilibrium", choices=["equilibrium", "dynamic"])
     ap.add_argument("--simulator", choices=["mjx", "analytic"], default="mjx")
