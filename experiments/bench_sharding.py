@@ -8,8 +8,8 @@ For each device count n (``jax.devices()[:n]``, the counts that exist): compile 
     strong: E(n) = t(1) / (n · t(n))        weak: E(n) = t(1) / t(n)
 
 and the agreement with the one-device run of the same runs (run r of a cell has the same key at
-every size): the design bit for bit, the largest difference at the first BO step, and the mean
-final best-so-far. JSON with ``--out``; a table on stdout.
+every size): the design's poses bit for bit and its q, the largest difference at the first BO step,
+and the mean final best-so-far. JSON with ``--out``; a table on stdout.
 
     # a GPU host (issue 13: 10 000 runs fixed, 10 000 runs per GPU; 6 cells -> 1667 per cell)
     python experiments/bench_sharding.py --strong-runs 1667 --weak-runs 1667 --out scaling.json
@@ -101,10 +101,11 @@ def _agreement(tr, ref, n_init: int) -> dict:
     b = [np.asarray(x)[:, :, :r] for x in (ref.poses, ref.qualities, ref.best_so_far)]
     head = n_init + 1
     return {"compared_runs_per_cell": r,
-            "design_bit_identical": bool(np.array_equal(a[0][..., :n_init, :],
-                                                        b[0][..., :n_init, :])
-                                         and np.array_equal(a[1][..., :n_init],
-                                                            b[1][..., :n_init])),
+            # the design poses come from the keys alone; their q through the estimators
+            "design_poses_bit_identical": bool(np.array_equal(a[0][..., :n_init, :],
+                                                              b[0][..., :n_init, :])),
+            "design_q_max_abs_diff": float(np.max(np.abs(a[1][..., :n_init]
+                                                         - b[1][..., :n_init]))),
             "all_bit_identical": all(np.array_equal(x, y) for x, y in zip(a, b, strict=True)),
             "first_bo_step_max_abs_diff_pose": float(np.max(np.abs(a[0][..., :head, :]
                                                                    - b[0][..., :head, :]))),
@@ -165,7 +166,8 @@ def main(argv=None):
             print(f"{mode:6s} {n} dev: {row['runs']:6d} runs ({row['padded_runs']} padded) "
                   f"compile {row['compile_s']:7.1f} s, run {row['best_run_s']:8.3f} s, "
                   f"{row['runs_per_s']:9.1f} runs/s, efficiency {row['efficiency']:.2f}; vs 1 dev: "
-                  f"design {'=' if g['design_bit_identical'] else '!='}, first BO step "
+                  f"design poses {'=' if g['design_poses_bit_identical'] else '!='}, |Δq| "
+                  f"{g['design_q_max_abs_diff']:.1e}, first BO step "
                   f"|Δpose| {g['first_bo_step_max_abs_diff_pose']:.1e}, final best "
                   f"{g['final_best_mean']:.3f} vs {g['final_best_mean_one_device']:.3f}",
                   flush=True)

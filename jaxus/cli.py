@@ -200,12 +200,32 @@ def _add_study(sub) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a StudyConfig field (JSON value), e.g. --set iqe_epochs=20 "
                         "--set 'unet={\"width\": 16}'; repeatable; changes the stage hashes")
+    p.add_argument("--devices", type=int, default=None, metavar="N",
+                   help="shard the BO runs over the first N devices (default: all devices JAX "
+                        "sees; not part of the stage hashes)")
+    p.add_argument("--distributed", action="store_true",
+                   help="one process per host: call jax.distributed.initialize() first (on SLURM, "
+                        "Open MPI, Kubernetes the cluster is detected; else give the three "
+                        "options below); --out must be on a file system every host sees")
+    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="with --distributed: process 0's address (or $JAX_COORDINATOR_ADDRESS)")
+    p.add_argument("--num-processes", type=int, default=None, help="with --distributed")
+    p.add_argument("--process-id", type=int, default=None, help="with --distributed")
     p.set_defaults(func=_run_study)
 
 
 def _run_study(args) -> int:
     import json
     import os
+
+    import jax
+
+    if args.distributed:  # before anything can start the backend (the config check imports phantom)
+        jax.distributed.initialize(coordinator_address=args.coordinator,
+                                   num_processes=args.num_processes, process_id=args.process_id)
+    elif (args.coordinator, args.num_processes, args.process_id) != (None, None, None):
+        raise SystemExit("jaxus study: --coordinator, --num-processes and --process-id need "
+                         "--distributed")
 
     if args.fast_compile == "on":
         # read when the XLA backend starts (the first computation), so setting it here works even
@@ -230,7 +250,13 @@ def _run_study(args) -> int:
         config = preset(args.preset, **over)
     except ValueError as e:
         raise SystemExit(f"jaxus study: {e}") from None
-    result = run_study(args.out, config)
+    if args.devices is not None:
+        if not 1 <= args.devices <= len(jax.devices()):
+            raise SystemExit(f"jaxus study: --devices {args.devices}: JAX sees "
+                             f"{len(jax.devices())} device(s); use 1..{len(jax.devices())}")
+    result = run_study(args.out, config, devices=args.devices)
+    if jax.process_index() != 0:  # process 0 prints the summary
+        return 0
     print("\nwall time per stage (s):")
     for s, r in result.items():
         print(f"  {s:>8}: {r['seconds']:7.1f}{'  (cached)' if r['cached'] else ''}")

@@ -5,12 +5,13 @@ devices (``--xla_force_host_platform_device_count`` must be set before JAX start
 so it cannot be set inside this pytest process without changing every other test), and checks
 its results here against the one-device program of the same process.
 
-What "equal" means (measured on XLA:CPU, jax 0.10): the per-device program of a 4-way
-partitioned module is compiled for 2 runs, not 6, and XLA fuses it slightly differently (417 vs
-419 fusions in the compiled HLO), so float32 results move by rounding. The initial design and the
-counters are bit-identical; the first BO step agrees to ~1e-4 in the pose and ~1e-6 in q; BO then
-amplifies that rounding as it amplifies any (EI's argmax flips to another candidate), so later
-steps are not compared — the same tolerance rule as tests/test_study.py's batched-vs-alone check.
+What "equal" means (measured on XLA:CPU, jax 0.10): the per-device program of a 4-way partitioned
+module is compiled for 2 runs, not 6, and XLA fuses it slightly differently (417 vs 419 fusions in
+the compiled HLO), so float32 results move by rounding. The initial design's poses and the counters
+are bit-identical, the design's qualities equal to 1e-6; the first BO step agrees to ~1e-4 in the
+pose and ~1e-6 in q; BO then amplifies that rounding as it amplifies any (EI's argmax flips to
+another candidate), so later steps are not compared — the same tolerance rule as
+tests/test_study.py's batched-vs-alone check.
 Bit-identical are the real runs whatever the padding holds.
 """
 
@@ -63,9 +64,12 @@ def test_sharded_closed_loop_equals_one_device(four_devices):
     _, res = four_devices
     one, sh = res["one_device"], res["sharded"]
     head = N_INIT + 1
-    # the design is computed from the keys alone: bit-identical, and so are its qualities
+    # the design poses are computed from the keys alone: bit-identical. Their qualities go through
+    # the estimators, batched 2 per device instead of 6: equal here, but only rounding-equal in
+    # general (the quick preset's nets on 4 devices differed; bench_sharding.py reports it)
     np.testing.assert_array_equal(sh[".poses"][..., :N_INIT, :], one[".poses"][..., :N_INIT, :])
-    np.testing.assert_array_equal(sh[".qualities"][..., :N_INIT], one[".qualities"][..., :N_INIT])
+    np.testing.assert_allclose(sh[".qualities"][..., :N_INIT], one[".qualities"][..., :N_INIT],
+                               rtol=0, atol=1e-6)
     # the first BO step: float32 rounding of a differently fused program
     np.testing.assert_allclose(sh[".poses"][..., :head, :], one[".poses"][..., :head, :],
                                rtol=1e-4, atol=1e-4)
@@ -120,23 +124,34 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_two_processes_share_one_mesh(tmp_path):
-    # the multi-host path on one machine: jax.distributed.initialize in two processes with two
-    # CPU devices each; the mesh spans all four, each process holds its own shards and
-    # to_host gathers the whole result onto both
-    import jax
-
-    from jaxus import objectives, space
-
+def _two_processes(script: str, out) -> None:
+    """Run ``script PROCESS_ID PORT OUT`` as processes 0 and 1 of one jax.distributed job."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
         [os.path.dirname(HERE), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)}
     env.pop("XLA_FLAGS", None)
     port = str(_free_port())
-    procs = [subprocess.Popen([sys.executable, os.path.join(HERE, "sharded_two_processes.py"),
-                               str(i), port, str(tmp_path)], env=env, stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True) for i in (0, 1)]
+    procs = [subprocess.Popen([sys.executable, os.path.join(HERE, script), str(i), port, str(out)],
+                              env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             for i in (0, 1)]
     logs = [p.communicate(timeout=300)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], "\n".join(log[-3000:] for log in logs)
+
+
+def _reference(seed: int, runs: int, poses: int, scale: float = 1.0):
+    import jax
+
+    from jaxus import objectives, space
+
+    keys = jax.random.split(jax.random.PRNGKey(seed), runs)
+    return scale * np.asarray(jax.vmap(
+        lambda k: jax.vmap(objectives.hartmann6_quality)(space.uniform(k, poses)))(keys))
+
+
+def test_two_processes_share_one_mesh(tmp_path):
+    # the multi-host path on one machine: jax.distributed.initialize in two processes with two
+    # CPU devices each; the mesh spans all four, each process holds its own shards and
+    # to_host gathers the whole result onto both
+    _two_processes("sharded_two_processes.py", tmp_path)
     got = [json.loads((tmp_path / f"process{i}.json").read_text()) for i in (0, 1)]
     for i, g in enumerate(got):
         assert (g["process_index"], g["process_count"]) == (i, 2)
@@ -145,7 +160,26 @@ def test_two_processes_share_one_mesh(tmp_path):
     assert got[0]["local_shard_rows"] == [[0, 2], [2, 4]]
     assert got[1]["local_shard_rows"] == [[4, 6], [6, 8]]
     assert got[0]["result"] == got[1]["result"]  # both processes hold the gathered result
-    keys = jax.random.split(jax.random.PRNGKey(11), 6)
-    ref = 2.0 * jax.vmap(lambda k: jax.vmap(objectives.hartmann6_quality)(space.uniform(k, 8)))(keys)
-    np.testing.assert_allclose(np.array(got[0]["result"], np.float32), np.asarray(ref),
+    np.testing.assert_allclose(np.array(got[0]["result"], np.float32), _reference(11, 6, 8, 2.0),
                                rtol=1e-6, atol=1e-7)
+
+
+def test_run_study_on_two_processes(tmp_path):
+    # run_study with stand-in stages on two processes: process 0 alone runs (and writes) every
+    # stage but bo, process 1 waits and reads them; both run bo; a rerun finds everything cached
+    _two_processes("sharded_study_processes.py", tmp_path)
+    runs = {int(f.name[len("process"):-len(".json")]): json.loads(f.read_text())
+            for f in tmp_path.glob("process*.json")}
+    stages = ("dataset", "iqe", "dkdata", "dk", "bo", "report")
+    assert runs[0]["first"] == dict.fromkeys(stages, False)
+    assert runs[1]["first"] == {**dict.fromkeys(stages, True), "bo": False}
+    assert runs[0]["second"] == runs[1]["second"] == dict.fromkeys(stages, True)
+    for s in stages:
+        (d,) = tmp_path.glob(f"{s}-*")
+        markers = sorted(p.name for p in d.glob("ran-by-*"))
+        assert markers == (["ran-by-0", "ran-by-1"] if s == "bo" else ["ran-by-0"]), (s, markers)
+        assert (d / "DONE").is_file()
+    (bo_dir,) = tmp_path.glob("bo-*")
+    np.testing.assert_allclose(np.load(bo_dir / "result.npy"), _reference(4, 6, 4), rtol=1e-6,
+                               atol=1e-7)
+    assert (tmp_path / "report.md").is_file() and (tmp_path / "stages.json").is_file()

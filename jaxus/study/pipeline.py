@@ -92,7 +92,8 @@ def _key(config: StudyConfig, stage: str):
 
 def _machine() -> dict:
     return {"platform": platform.platform(), "python": platform.python_version(),
-            "jax": jax.__version__, "devices": [str(d) for d in jax.devices()]}
+            "jax": jax.__version__, "devices": [str(d) for d in jax.devices()],
+            "processes": jax.process_count()}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -292,21 +293,30 @@ _TRACE_FIELDS = ("poses", "q", "best_so_far", "gt", "gt_grade", "n_nonfinite", "
 
 
 def _run_method(config: StudyConfig, method: str, models, variables, dk_params, phantoms, keys,
-                gt_fn, log: Callable, cache_key: str = "") -> tuple[dict, dict]:
+                gt_fn, log: Callable, cache_key: str = "", devices=None) -> tuple[dict, dict]:
     """One method's closed-loop runs (one compiled program) and the ground truth of every pose:
     ``({field: (F, P, R, ...) array}, timing)``.
+
+    The run axis R is sharded over ``devices`` (``jaxus.sharding.run_mesh``: default every device
+    of every process), padded to a multiple of their number; the padding is cut off here.
 
     With the persistent cache on, the program is also stored as an exported program under
     ``cache_key`` (the method directory's name: its hash covers every setting the program closes
     over), so a later study with the same settings loads it without tracing."""
-    from jaxus import compile_cache
+    from jaxus import compile_cache, sharding
     from jaxus.study.loop import make_closed_loop
 
     mc, ms = models
     F, P, R = keys.shape[:3]
-    base = make_closed_loop(scan_config(config), bo_config(config), method, mc, ms,
-                            config.qc_expectation, feedbacks=config.feedbacks)
-    args = (keys, phantoms, variables, dk_params)
+    mesh = sharding.run_mesh(devices)
+    in_axes = (2, None, None, None)  # keys (F, P, R, 2) split over the devices; the rest whole
+    base = sharding.shard_runs(
+        make_closed_loop(scan_config(config), bo_config(config), method, mc, ms,
+                         config.qc_expectation, feedbacks=config.feedbacks),
+        mesh, in_axes, out_axis=2)
+    args, _ = sharding.prepare((keys, phantoms, variables, dk_params), in_axes, mesh)
+    if jax.process_count() > 1:
+        cache_key = ""  # several processes: no exported-program cache (single-process only)
     hits = compile_cache.stats()
     t0 = time.perf_counter()
     call, how = (compile_cache.exported(base, args, key=f"study-bo:{cache_key}") if cache_key
@@ -317,12 +327,14 @@ def _run_method(config: StudyConfig, method: str, models, variables, dk_params, 
     t2 = time.perf_counter()
     tr = jax.block_until_ready(compiled(*args))
     t3 = time.perf_counter()
+    tr = sharding.cut_runs(sharding.to_host(tr), 2, R)
+    n_dev = mesh.devices.size
     cache = _cache_outcome(hits, compile_cache.stats())
     exp_words = {"hit": "program loaded, not traced", "miss": "program exported",
                  "off": "not exported"}[how]
     log(f"bo {method}: compile {t2 - t0:.1f} s (trace+lower {t1 - t0:.1f} s, {exp_words}; XLA "
         f"{t2 - t1:.1f} s, {_CACHE_WORDS[cache]}), {F * P * R} runs × {config.n_steps} steps "
-        f"in {t3 - t2:.1f} s")
+        f"in {t3 - t2:.1f} s" + (f" on {n_dev} devices" if n_dev > 1 else ""))
     poses = np.asarray(tr.poses)  # (F, P, R, T, 6)
     ph_idx = np.broadcast_to(np.arange(P)[None, :, None, None], poses.shape[:-1])
     gq, gg = gt_fn(phantoms, jnp.asarray(ph_idx.reshape(-1), jnp.int32),
@@ -335,14 +347,17 @@ def _run_method(config: StudyConfig, method: str, models, variables, dk_params, 
            "n_degenerate_fits": np.asarray(tr.n_degenerate_fits)}
     timing = {"compile_s": t2 - t0, "trace_lower_s": t1 - t0, "xla_compile_s": t2 - t1,
               "compile_cache": cache, "exported_program": how, "run_s": t3 - t2,
-              "runs": F * P * R,
+              "runs": F * P * R, "devices": n_dev, "padded_runs": F * P * args[0].shape[2],
               "ground_truth_s": t4 - t3}
     return out, timing
 
 
-def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None:
-    """All BO runs: one compiled program per method, vmapped over feedbacks × phantoms × runs;
-    each method's runs cached in :func:`method_dir` (reused by any study with the same settings)."""
+def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=None) -> None:
+    """All BO runs: one compiled program per method, vmapped over feedbacks × phantoms × runs
+    and sharded over ``devices`` (default all; see :func:`_run_method`); each method's runs
+    cached in :func:`method_dir` (reused by any study with the same settings). With several
+    processes every process runs this stage (the runs are split over all of their devices) and
+    process 0 writes the files."""
     from tqdm import tqdm
 
     from jaxus import bo, deep_kernel
@@ -360,7 +375,8 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None:
     keys = jax.random.split(_key(config, "bo"), F * P * R).reshape(F, P, R, -1)
     gt_fn = make_ground_truth(scan_config(config), chunk=config.gt_chunk)
     results, timing = {}, {}
-    for method in tqdm(config.methods, desc="bo", unit="method"):
+    writer = jax.process_index() == 0
+    for method in tqdm(config.methods, desc="bo", unit="method", disable=not writer):
         md = method_dir(config, d.parent, inputs, method)
         if (md / "DONE").is_file():
             with np.load(md / "trace.npz") as z:
@@ -368,14 +384,18 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None:
             timing[method] = {**json.loads((md / "timing.json").read_text()), "cached": True}
             log(f"bo {method}: cached ({md})")
             continue
-        md.mkdir(parents=True, exist_ok=True)
         results[method], timing[method] = _run_method(
             config, method, (mc, ms), variables,
             dk_params if method in bo.DEEP_KERNELS else None, phantoms, keys, gt_fn, log,
-            cache_key=md.name)
+            cache_key=md.name, devices=devices)
+        if not writer:
+            continue
+        md.mkdir(parents=True, exist_ok=True)
         np.savez(md / "trace.npz", **results[method])
         (md / "timing.json").write_text(json.dumps(timing[method], indent=2))
         (md / "DONE").write_text(json.dumps({"machine": _machine()}))
+    if not writer:
+        return
     timing["ground_truth_s"] = sum(t["ground_truth_s"] for t in timing.values())
     np.savez(d / "traces.npz", methods=np.array(config.methods),
              feedbacks=np.array(config.feedbacks), phantoms=np.array(config.phantoms),
@@ -398,49 +418,80 @@ def _remove(path: Path) -> None:
     shutil.rmtree(path) if path.is_dir() else path.unlink()
 
 
-def run_study(out, config: StudyConfig, *, log: Callable = print, stages=None) -> dict:
+def _barrier(name: str) -> None:
+    """Wait for every process (a no-op in a single process)."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(f"jaxus-study-{name}")
+
+
+def run_study(out, config: StudyConfig, *, log: Callable = print, stages=None,
+              devices=None) -> dict:
     """Run (or resume) the study under ``out``; returns ``{stage: {"dir", "seconds", "cached"}}``.
 
     ``stages`` (default :data:`STAGE_FUNCS`) maps stage names to functions, so tests can inject
-    failures or counters.
+    failures or counters. ``devices``: shard the BO runs over the first N devices (default: all
+    of them); not part of any stage hash (the run keys do not depend on it; docs/study.md says
+    what does).
+
+    Several processes (after ``jax.distributed.initialize``, ``out`` on a file system every
+    process sees): process 0 computes and writes every stage but ``bo`` while the others wait at
+    a barrier and then read its files; every process runs ``bo`` (the runs are split over all of
+    their devices) and process 0 writes it.
     """
     stages = STAGE_FUNCS if stages is None else stages
+    lead = jax.process_index() == 0
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "study_config.json").write_text(json.dumps(config.to_dict(), indent=2))
+    if lead:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "study_config.json").write_text(json.dumps(config.to_dict(), indent=2))
     dirs = stage_dirs(config)
     result = {}
     for s in STAGES:
         name, scfg = dirs[s]
         d = out / name
         done = d / "DONE"
+        if not lead and s != "bo":  # process 0 computes it; read its result after the barrier
+            _barrier(s)
+            info = json.loads(done.read_text())
+            result[s] = {"dir": str(d), "seconds": info["seconds"], "cached": True}
+            continue
         if done.is_file():
             info = json.loads(done.read_text())
             result[s] = {"dir": str(d), "seconds": info["seconds"], "cached": True}
             log(f"[{s}] cached: {d} ({info['seconds']:.1f} s when computed)")
+            _barrier(s)
             continue
         kept = []
-        if d.exists():  # a half-written stage from an interrupted run: keep only its checkpoints
-            for p in d.iterdir():
-                if p.name.endswith(RESUMABLE_SUFFIX):
-                    kept.append(p.name)
-                else:
-                    _remove(p)
-        d.mkdir(parents=True, exist_ok=True)
-        (d / "config.json").write_text(json.dumps({"stage": s, **scfg, "study": config.to_dict()},
-                                                  indent=2, default=str))
+        if lead:
+            if d.exists():  # a half-written stage from an interrupted run: keep its checkpoints
+                for p in d.iterdir():
+                    if p.name.endswith(RESUMABLE_SUFFIX):
+                        kept.append(p.name)
+                    else:
+                        _remove(p)
+            d.mkdir(parents=True, exist_ok=True)
+            (d / "config.json").write_text(json.dumps(
+                {"stage": s, **scfg, "study": config.to_dict()}, indent=2, default=str))
+        if s == "bo":  # every process runs it: start once process 0 has prepared its directory
+            _barrier("bo-start")
         log(f"[{s}] running -> {d}" + (f" (resuming from {', '.join(sorted(kept))})" if kept else ""))
         t0 = time.perf_counter()
         inputs = {u: out / dirs[u][0] for u in UPSTREAM[s]}
-        stages[s](config, d, inputs, log)
+        extra = {"devices": devices} if s == "bo" and devices is not None else {}
+        stages[s](config, d, inputs, log, **extra)
         sec = time.perf_counter() - t0
-        done.write_text(json.dumps({"seconds": sec, "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ",
-                                                                               time.gmtime()),
-                                    "machine": _machine()}))
-        for p in d.glob(f"*{RESUMABLE_SUFFIX}"):  # resumable state is no longer needed
-            _remove(p)
+        if lead:
+            done.write_text(json.dumps({"seconds": sec, "finished": time.strftime(
+                "%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": _machine()}))
+            for p in d.glob(f"*{RESUMABLE_SUFFIX}"):  # resumable state is no longer needed
+                _remove(p)
+        _barrier(s)
         result[s] = {"dir": str(d), "seconds": sec, "cached": False}
         log(f"[{s}] done in {sec:.1f} s")
+    if not lead:
+        return result
     (out / "stages.json").write_text(json.dumps(result, indent=2))
     # the report's files are also copied to the top of OUT for convenience
     rep = Path(result["report"]["dir"])
