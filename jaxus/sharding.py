@@ -16,7 +16,7 @@ every device gets whole (replicated). Every leaf of the output has its run axis 
 Why ``shard_map`` and not only ``jit`` with ``in_shardings``: the closed loop
 (``jaxus.study.loop``) reshapes (F, P, R) to (P, F·R) and (F, P·R) on the way into the
 simulator and the GP; with R sharded, the merged axis is no longer a contiguous block per
-device, and the SPMD partitioner inserts all-gathers (31 in the quick closed loop on 4 CPU
+device, and the SPMD partitioner inserts all-gathers (31 in the tests' tiny closed loop on 4 CPU
 devices, measured with ``compiled.as_text()``), i.e. moves every run to every device.
 ``shard_map`` states the truth instead: each device runs the function on its own block.
 
@@ -28,7 +28,7 @@ reduction, sort or normalisation crosses the run axis), which ``tests/test_shard
 by changing the padding's keys and finding the real runs bit for bit unchanged. What padding and
 device count do change is the batch each device compiles for: XLA fuses and vectorises the
 program for (R / n) runs differently than for R, which moves float32 results by rounding (the
-design is exact; see docs/study.md, "Sharding over devices").
+design poses are exact; see docs/study.md, "Sharding over devices").
 
 Several hosts: call ``jax.distributed.initialize()`` first (one process per host); then
 ``jax.devices()`` lists every host's devices, ``run_mesh()`` spans them all, :func:`prepare`

@@ -387,7 +387,7 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=
         results[method], timing[method] = _run_method(
             config, method, (mc, ms), variables,
             dk_params if method in bo.DEEP_KERNELS else None, phantoms, keys, gt_fn, log,
-            cache_key=md.name, devices=devices)
+            cache_key=md.name, **({} if devices is None else {"devices": devices}))
         if not writer:
             continue
         md.mkdir(parents=True, exist_ok=True)
