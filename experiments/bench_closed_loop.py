@@ -43,12 +43,12 @@ from jaxus.study.loop import make_closed_loop
 IN_AXES = (2, None, None, None)  # keys (F, P, R, 2) split on R; the rest replicated
 
 
-def build(preset: str, kernel: str, steps: int, runs: int, dtype: str | None = None,
-          settle: str = "equilibrium", simulator: str = "mjx"):
-    """``(study, (keys (2, 3, runs, 2), phantoms, variables, dk_params), qc model)``: the
-    closed loop of ``jaxus study --preset PRESET`` for feedbacks (qc, qs) × phantoms P0-P2, with
-    randomly initialised estimators and φ_D. ``simulator="analytic"``: the tests' analytic
-    stand-in for MJX (tests/helpers.fake_scan; a cheap compile for CPU checks of the plumbing)."""
+def build(preset: str, runs: int, kernel: str, steps: int = 50, settle: str = "equilibrium",
+          dtype: str | None = None, seed: int = 0, simulator: str = "mjx"):
+    """The closed-loop study program (not jitted) and its arguments for 2 feedbacks × 3 phantoms
+    × ``runs`` runs, randomly initialised estimators and φ_D: ``(study, (keys, phantoms,
+    variables, dk_params), info)``. ``simulator="analytic"``: the tests' analytic stand-in for
+    MJX (tests/helpers.fake_scan; a cheap compile for CPU checks of the plumbing)."""
     cfg = study_config.preset(preset, n_steps=steps, settle=settle)
     models = {}
     for name, kind in (("qc", "classifier-ssop"), ("qs", "unet")):
@@ -62,7 +62,7 @@ def build(preset: str, kernel: str, steps: int, runs: int, dtype: str | None = N
     dk_params = jax.tree.map(lambda a: jnp.stack([a, a]), dk)
     phantoms = stack_phantoms([PHANTOMS[p] for p in ("P0", "P1", "P2")])
     F, P, R = 2, 3, runs
-    keys = jax.random.split(jax.random.PRNGKey(0), F * P * R).reshape(F, P, R, -1)
+    keys = jax.random.split(jax.random.PRNGKey(seed), F * P * R).reshape(F, P, R, -1)
     extra = {}
     if simulator == "analytic":
         sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
@@ -71,7 +71,10 @@ def build(preset: str, kernel: str, steps: int, runs: int, dtype: str | None = N
         extra["scan_fn"] = fake_scan
     study = make_closed_loop(pipeline.scan_config(cfg), pipeline.bo_config(cfg), kernel, mc, ms,
                              **extra)
-    return study, (keys, phantoms, variables, dk_params), mc
+    info = {"preset": preset, "kernel": kernel, "settle": settle, "iqe_dtype": mc.config.dtype,
+            "image_size": cfg.image_size, "cells": "2 feedbacks x 3 phantoms x runs",
+            "simulator": simulator}
+    return study, (keys, phantoms, variables, dk_params), info
 
 
 def main(argv=None):
@@ -107,14 +110,14 @@ def main(argv=None):
                 json.dump(res, f, indent=2)
         return
     cache_dir = setup_cache(args)
-    study, inputs, mc = build(args.preset, args.kernel, args.steps, args.runs, args.dtype,
-                              args.settle, args.simulator)
-    keys, phantoms, variables, dk_params = inputs
+    study, study_args, info = build(args.preset, args.runs, args.kernel, args.steps, args.settle,
+                                    args.dtype, simulator=args.simulator)
+    keys, phantoms, variables, dk_params = study_args
     n_dev = len(jax.devices()) if args.devices == 0 else args.devices
     if args.devices is not None:  # sharded: the run axis split over n_dev devices
         mesh = sharding.run_mesh(n_dev)
         study = sharding.shard_runs(study, mesh, IN_AXES, out_axis=2)
-        (keys, phantoms, variables, dk_params), _ = sharding.prepare(inputs, IN_AXES, mesh)
+        (keys, phantoms, variables, dk_params), _ = sharding.prepare(study_args, IN_AXES, mesh)
     compiled, ct = timed_compile(study, keys, phantoms, variables, dk_params)
     print(f"compile {ct['total_s']:.1f} s (trace {ct['trace_s']:.1f}, lower {ct['lower_s']:.1f}, "
           f"XLA {ct['compile_s']:.1f}; StableHLO {ct['stablehlo_chars'] / 1e6:.2f} M chars; "
@@ -130,7 +133,7 @@ def main(argv=None):
            "preset": args.preset, "runs": F * P * args.runs, "steps": args.steps,
            "devices": 1 if args.devices is None else n_dev, "padded_runs": F * P * keys.shape[2],
            "simulator": args.simulator,
-           "dtype": mc.config.dtype, "settle": args.settle,
+           "dtype": info["iqe_dtype"], "settle": args.settle,
            "compile_s": ct["total_s"], "compile": ct, "cache_dir": cache_dir, "run_s": times,
            "finite": None if tr is None else bool(jnp.all(jnp.isfinite(tr.qualities)))}
     emit(res)

@@ -135,8 +135,8 @@ def main(argv=None):
     skipped = [n for n in args.counts if n > len(devices)]
     top = max(counts)
     r_max = max(args.strong_runs, args.weak_runs * top)
-    study, inputs, mc = build(args.preset, args.kernel, args.steps, r_max, None, args.settle,
-                              args.simulator)
+    study, inputs, _ = build(args.preset, r_max, args.kernel, args.steps, args.settle,
+                             simulator=args.simulator)
     from jaxus.study import config as study_config
     from jaxus.study import pipeline
 
