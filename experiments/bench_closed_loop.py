@@ -13,6 +13,12 @@ directory: the first compiles from scratch, the second is a user's second run.
 ``--preset quick`` times the quick preset's loop instead (32-px images, tiny estimators, its EI
 maximiser), e.g. on a CPU: ``--preset quick --runs 5 --settle dynamic`` against the default
 settle.
+
+``--devices N`` shards the run axis over the first N devices (``jaxus.sharding``; 0 = all), e.g.
+on a CPU with simulated devices:
+``XLA_FLAGS=--xla_force_host_platform_device_count=4 python experiments/bench_closed_loop.py
+--preset quick --simulator analytic --runs 6 --devices 4``. Scaling curves over 1, 2, 4, 8
+devices: ``experiments/bench_sharding.py``.
 """
 
 from __future__ import annotations
@@ -21,24 +27,28 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 from coldwarm import add_cache_args, cold_warm, emit, setup_cache, timed_compile
 
-from jaxus import bo, deep_kernel
+from jaxus import bo, deep_kernel, sharding
 from jaxus.iqe_flax import estimator
 from jaxus.phantom import PHANTOMS, stack_phantoms
 from jaxus.study import config as study_config
 from jaxus.study import pipeline
 from jaxus.study.loop import make_closed_loop
 
+IN_AXES = (2, None, None, None)  # keys (F, P, R, 2) split on R; the rest replicated
+
 
 def build(preset: str, runs: int, kernel: str, steps: int = 50, settle: str = "equilibrium",
-          dtype: str | None = None, seed: int = 0):
+          dtype: str | None = None, seed: int = 0, simulator: str = "mjx"):
     """The closed-loop study program (not jitted) and its arguments for 2 feedbacks × 3 phantoms
     × ``runs`` runs, randomly initialised estimators and φ_D: ``(study, (keys, phantoms,
-    variables, dk_params), info)``."""
+    variables, dk_params), info)``. ``simulator="analytic"``: the tests' analytic stand-in for
+    MJX (tests/helpers.fake_scan; a cheap compile for CPU checks of the plumbing)."""
     cfg = study_config.preset(preset, n_steps=steps, settle=settle)
     models = {}
     for name, kind in (("qc", "classifier-ssop"), ("qs", "unet")):
@@ -53,9 +63,17 @@ def build(preset: str, runs: int, kernel: str, steps: int = 50, settle: str = "e
     phantoms = stack_phantoms([PHANTOMS[p] for p in ("P0", "P1", "P2")])
     F, P, R = 2, 3, runs
     keys = jax.random.split(jax.random.PRNGKey(seed), F * P * R).reshape(F, P, R, -1)
-    study = make_closed_loop(pipeline.scan_config(cfg), pipeline.bo_config(cfg), kernel, mc, ms)
+    extra = {}
+    if simulator == "analytic":
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+        from helpers import fake_scan
+
+        extra["scan_fn"] = fake_scan
+    study = make_closed_loop(pipeline.scan_config(cfg), pipeline.bo_config(cfg), kernel, mc, ms,
+                             **extra)
     info = {"preset": preset, "kernel": kernel, "settle": settle, "iqe_dtype": mc.config.dtype,
-            "image_size": cfg.image_size, "cells": "2 feedbacks x 3 phantoms x runs"}
+            "image_size": cfg.image_size, "cells": "2 feedbacks x 3 phantoms x runs",
+            "simulator": simulator}
     return study, (keys, phantoms, variables, dk_params), info
 
 
@@ -72,6 +90,11 @@ def main(argv=None):
                     help="MJX settle: the root search (default) or the preset's time steps")
     ap.add_argument("--repeats", type=int, default=2,
                     help="timed runs after the compile (0: time the compile only)")
+    ap.add_argument("--devices", type=int, default=None,
+                    help="shard the run axis over the first N devices (0: all; default: no "
+                         "sharding, one device as before); runs are padded to a multiple of N")
+    ap.add_argument("--simulator", choices=["mjx", "analytic"], default="mjx",
+                    help="analytic: the tests' stand-in for MJX (plumbing checks on a CPU)")
     ap.add_argument("--out")
     add_cache_args(ap)
     args = ap.parse_args(argv)
@@ -88,8 +111,13 @@ def main(argv=None):
         return
     cache_dir = setup_cache(args)
     study, study_args, info = build(args.preset, args.runs, args.kernel, args.steps, args.settle,
-                                    args.dtype)
+                                    args.dtype, simulator=args.simulator)
     keys, phantoms, variables, dk_params = study_args
+    n_dev = len(jax.devices()) if args.devices == 0 else args.devices
+    if args.devices is not None:  # sharded: the run axis split over n_dev devices
+        mesh = sharding.run_mesh(n_dev)
+        study = sharding.shard_runs(study, mesh, IN_AXES, out_axis=2)
+        (keys, phantoms, variables, dk_params), _ = sharding.prepare(study_args, IN_AXES, mesh)
     compiled, ct = timed_compile(study, keys, phantoms, variables, dk_params)
     print(f"compile {ct['total_s']:.1f} s (trace {ct['trace_s']:.1f}, lower {ct['lower_s']:.1f}, "
           f"XLA {ct['compile_s']:.1f}; StableHLO {ct['stablehlo_chars'] / 1e6:.2f} M chars; "
@@ -100,8 +128,11 @@ def main(argv=None):
         t2 = time.perf_counter()
         tr = jax.block_until_ready(compiled(keys, phantoms, variables, dk_params))
         times.append(time.perf_counter() - t2)
+    F, P = keys.shape[:2]
     res = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "kernel": args.kernel,
-           "preset": args.preset, "runs": 6 * args.runs, "steps": args.steps,
+           "preset": args.preset, "runs": F * P * args.runs, "steps": args.steps,
+           "devices": 1 if args.devices is None else n_dev, "padded_runs": F * P * keys.shape[2],
+           "simulator": args.simulator,
            "dtype": info["iqe_dtype"], "settle": args.settle,
            "compile_s": ct["total_s"], "compile": ct, "cache_dir": cache_dir, "run_s": times,
            "finite": None if tr is None else bool(jnp.all(jnp.isfinite(tr.qualities)))}
