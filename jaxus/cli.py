@@ -202,7 +202,7 @@ def _add_study(sub) -> None:
                         "--set 'unet={\"width\": 16}'; repeatable; changes the stage hashes")
     p.add_argument("--devices", type=int, default=None, metavar="N",
                    help="shard the BO runs over the first N devices (default: all devices JAX "
-                        "sees; not part of the stage hashes)")
+                        "sees; a count > 1 joins the BO stage's hash: float32 rounding differs)")
     p.add_argument("--distributed", action="store_true",
                    help="one process per host: call jax.distributed.initialize() first (on SLURM, "
                         "Open MPI, Kubernetes the cluster is detected; else give the three "

@@ -166,6 +166,11 @@ def test_stage_hashes_follow_dependencies():
         d = pipeline.stage_dirs(study_config.preset("quick", **change))
         assert all(d[s][0] != a[s][0] for s in ("dataset", "dkdata", "bo")), change
     assert c["dk"][0] != a["dk"][0]  # downstream of the IQE
+    # sharded over 4 devices: the BO stage (rounding differs) and its report move, nothing else;
+    # one device keeps the unsharded hashes
+    e = pipeline.stage_dirs(study_config.preset("quick"), 4)
+    assert [e[s][0] == a[s][0] for s in pipeline.STAGES] == [True] * 4 + [False] * 2
+    assert pipeline.stage_dirs(study_config.preset("quick"), 1) == a
 
 
 def test_overrides_parse_validate_and_rehash():

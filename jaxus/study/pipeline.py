@@ -55,12 +55,23 @@ SCAN_BATCH = 256  # fixed batch of the dataset / DK-data scans (one compile, reu
 METHOD_CACHE = "bo-methods"
 
 
-def stage_dirs(config: StudyConfig) -> dict[str, tuple[str, dict]]:
-    """``{stage: (dirname, stage config)}``; the hash chains through the upstream stages."""
+def n_devices(devices=None) -> int:
+    """How many devices the BO runs are sharded over (``devices``: None = all, or N)."""
+    return jax.device_count() if devices is None else int(devices)
+
+
+def stage_dirs(config: StudyConfig, n_dev: int = 1) -> dict[str, tuple[str, dict]]:
+    """``{stage: (dirname, stage config)}``; the hash chains through the upstream stages.
+
+    ``n_dev``: the devices the BO runs are sharded over. Sharded runs agree with one device's only
+    to float32 rounding (which BO amplifies), so with more than one device the count joins the
+    BO stage's hash: a study never reuses runs computed on another number of devices."""
     full = config.to_dict()
     out: dict[str, tuple[str, dict]] = {}
     for s in STAGES:
         d = {k: full[k] for k in STAGE_FIELDS[s]}
+        if s == "bo" and n_dev > 1:
+            d["devices"] = n_dev
         d["upstream"] = {u: out[u][0] for u in UPSTREAM[s]}
         if s == "dataset":  # a new simulated world invalidates every stage (all are downstream)
             from jaxus.phantom import SIMULATOR_VERSION
@@ -278,11 +289,13 @@ def _cache_outcome(before: dict, after: dict) -> str:
     return "miss" if after["misses"] > before["misses"] else "off"
 
 
-def method_dir(config: StudyConfig, out: Path, inputs: dict, method: str) -> Path:
+def method_dir(config: StudyConfig, out: Path, inputs: dict, method: str, n_dev: int = 1) -> Path:
     """``OUT/bo-methods/<method>-<hash>``: one method's runs, keyed by the BO stage's settings
-    without the method list, the upstream stages and the method."""
+    without the method list, the upstream stages, the method and (if > 1) the device count."""
     full = config.to_dict()
     d = {k: full[k] for k in STAGE_FIELDS["bo"] if k != "methods"}
+    if n_dev > 1:
+        d["devices"] = n_dev
     d["upstream"] = {u: Path(inputs[u]).name for u in UPSTREAM["bo"]}
     d["method"] = method
     return Path(out) / METHOD_CACHE / f"{method}-{config_hash(d)}"
@@ -377,7 +390,7 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=
     results, timing = {}, {}
     writer = jax.process_index() == 0
     for method in tqdm(config.methods, desc="bo", unit="method", disable=not writer):
-        md = method_dir(config, d.parent, inputs, method)
+        md = method_dir(config, d.parent, inputs, method, n_devices(devices))
         if (md / "DONE").is_file():
             with np.load(md / "trace.npz") as z:
                 results[method] = {k: z[k] for k in _TRACE_FIELDS}
@@ -433,8 +446,8 @@ def run_study(out, config: StudyConfig, *, log: Callable = print, stages=None,
 
     ``stages`` (default :data:`STAGE_FUNCS`) maps stage names to functions, so tests can inject
     failures or counters. ``devices``: shard the BO runs over the first N devices (default: all
-    of them); not part of any stage hash (the run keys do not depend on it; docs/study.md says
-    what does).
+    of them); the run keys do not depend on it, but the float32 rounding does, so a count > 1 is
+    part of the BO stage's hash (:func:`stage_dirs`; docs/study.md says what is equal).
 
     Several processes (after ``jax.distributed.initialize``, ``out`` on a file system every
     process sees): process 0 computes and writes every stage but ``bo`` while the others wait at
@@ -447,7 +460,7 @@ def run_study(out, config: StudyConfig, *, log: Callable = print, stages=None,
     if lead:
         out.mkdir(parents=True, exist_ok=True)
         (out / "study_config.json").write_text(json.dumps(config.to_dict(), indent=2))
-    dirs = stage_dirs(config)
+    dirs = stage_dirs(config, n_devices(devices))
     result = {}
     for s in STAGES:
         name, scfg = dirs[s]
