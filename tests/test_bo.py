@@ -130,12 +130,13 @@ def test_nonfinite_qualities_never_enter_the_gp():
 
 def test_update_masks_and_counts():
     cfg = dataclasses.replace(SMALL, n_init=1, n_steps=2)
-    s = bo.init(jax.random.PRNGKey(0), cfg)
+    s = jax.jit(lambda k: bo.init(k, cfg))(jax.random.PRNGKey(0))
+    update = jax.jit(lambda s, p, q: bo.update(s, p, q, cfg))  # one compile, not op by op
     pose = jnp.asarray(space.from_unit(jnp.full(6, 0.5)))
-    s = bo.update(s, pose, jnp.nan, cfg)
-    s = bo.update(s, pose, 0.4, cfg)
-    s = bo.update(s, pose, 0.6, cfg)
-    s = bo.update(s, pose, 0.9, cfg)  # buffer full: ignored, nothing overwritten
+    s = update(s, pose, jnp.float32(jnp.nan))
+    s = update(s, pose, jnp.float32(0.4))
+    s = update(s, pose, jnp.float32(0.6))
+    s = update(s, pose, jnp.float32(0.9))  # buffer full: ignored, nothing overwritten
     assert int(s.count) == 3 and int(s.n_nonfinite) == 1
     np.testing.assert_array_equal(np.asarray(s.data.mask), [False, True, True])
     np.testing.assert_allclose(np.asarray(s.data.y)[1:], [0.4, 0.6])
@@ -250,12 +251,13 @@ def _TURBO_UPDATE(cfg, _cache={}):  # noqa: B006 - one compile for all examples
 def test_turbo_trust_region_box():
     """Centred on the best point, side L·w with w the ARD length-scales at geometric mean 1."""
     cfg = bo.method_config("turbo", TINY)
-    s = bo.init(jax.random.PRNGKey(0), cfg)
+    s = jax.jit(lambda k: bo.init(k, cfg))(jax.random.PRNGKey(0))
     x = jnp.full((cfg.n_total, 6), 0.5).at[1].set(jnp.asarray([0.2, 0.5, 0.5, 0.5, 0.5, 0.9]))
     y = jnp.zeros(cfg.n_total).at[1].set(1.0)
     s = s._replace(data=gp.Data(x, y, jnp.arange(cfg.n_total) < 3))
     ls = jnp.log(jnp.asarray([1.0, 4.0, 1.0, 1.0, 0.25, 1.0]))
-    low, high = bo._trust_region(s, s.params._replace(log_lengthscale=ls), cfg)
+    low, high = jax.jit(lambda s, p: bo._trust_region(s, p, cfg))(
+        s, s.params._replace(log_lengthscale=ls))
     half = 0.5 * 0.8 * np.array([1.0, 4.0, 1.0, 1.0, 0.25, 1.0])
     center = np.array([0.2, 0.5, 0.5, 0.5, 0.5, 0.9])
     np.testing.assert_allclose(low, np.clip(center - half, 0, 1), rtol=1e-6)
@@ -300,15 +302,20 @@ def test_deep_kernel_end_to_end():
 
     # DKL: the same φ_D fine-tuned online through the LML; it moves φ_D and never lowers the LML
     dkl = dataclasses.replace(cfg, kernel="dkl", n_steps=3, dkl_lr=1e-3)
-    state = bo.init(jax.random.PRNGKey(2), dkl)
+    state = jax.jit(lambda k: bo.init(k, dkl))(jax.random.PRNGKey(2))
     design = space.from_unit(state.design, dkl.box)
-    for p in design:
-        state = bo.update(state, p, objectives.hartmann6_quality(p), dkl)
+    update = jax.jit(lambda s, p, q: bo.update(s, p, q, dkl))  # compiled once, not op by op
+    for p, q_p in zip(design, jax.jit(jax.vmap(objectives.hartmann6_quality))(design), strict=True):
+        state = update(state, p, q_p)
     _, after = jax.jit(lambda s: bo.acquire(s, dkl))(state)
     moved = [float(jnp.max(jnp.abs(a - b))) for a, b in
              zip(jax.tree.leaves(after.method_state), jax.tree.leaves(res.params), strict=True)]
     assert max(moved) > 0
-    data, _, _ = bo._standardise(state.data)
-    lml = [float(gp.log_marginal_likelihood(after.params, data, deep_kernel.features(p)))
-           for p in (res.params, after.method_state)]
+
+    @jax.jit
+    def lml_of(phi):
+        data, _, _ = bo._standardise(state.data)
+        return gp.log_marginal_likelihood(after.params, data, deep_kernel.features(phi))
+
+    lml = [float(lml_of(p)) for p in (res.params, after.method_state)]
     assert lml[1] >= lml[0] - 1e-4, lml

@@ -22,6 +22,7 @@ from jaxus.phantom import (
     PHANTOMS,
     Phantom,
     ScanConfig,
+    contact,
     dataset,
     fan_mask,
     make_phantom,
@@ -44,6 +45,24 @@ NAMES = ("P0", "P1", "P2")
 
 # vmap over stacked phantoms *and* poses: the one batched program of this file.
 _scan_stacked = jax.jit(jax.vmap(functools.partial(scan, config=CFG), in_axes=(0, 0)))
+
+# The default equilibrium settle vmapped over SETTLE_BATCH phantoms and poses, shared by the tests
+# below (each MJX compile costs tens of seconds on a 2-core CPU). Tests that monkeypatch
+# contact.mjx_model build their own (a cached program would not see the patched model).
+SETTLE_BATCH = 24
+_settle_eq = jax.jit(jax.vmap(lambda ph, p: contact.settle(ph, p)))
+
+
+def _settled(program, phantoms: list, poses):
+    """``program`` on ``phantoms[i]``, ``poses[i]``, padded to SETTLE_BATCH (one compile); the
+    first ``len(poses)`` states."""
+    poses = np.asarray(poses, np.float32)
+    n = len(poses)
+    assert len(phantoms) == n <= SETTLE_BATCH
+    pad = np.concatenate([poses, np.repeat(poses[:1], SETTLE_BATCH - n, 0)])
+    phs = stack_phantoms(list(phantoms) + [phantoms[0]] * (SETTLE_BATCH - n))
+    st = program(phs, jnp.asarray(pad))
+    return jax.tree_util.tree_map(functools.partial(_head, n=n), st)
 
 
 def _head(a, n):
@@ -83,23 +102,20 @@ def test_settled_force_matches_command_within_1pct():
 
 
 def test_dynamic_settle_comes_to_rest_at_the_commanded_force():
-    from jaxus.phantom import contact
-
-    poses = jnp.asarray(space.uniform(jax.random.key(4), 24))
+    poses = np.asarray(space.uniform(jax.random.key(4), 24))
     phs = stack_phantoms([PHANTOMS[NAMES[i % 3]] for i in range(24)])
     st = jax.jit(jax.vmap(lambda ph, p: contact.settle(ph, p, method="dynamic", steps=100,
-                                                       timestep=0.004)))(phs, poses)
-    np.testing.assert_allclose(np.asarray(st.force), np.asarray(poses[:, 2]), rtol=0.01)
+                                                       timestep=0.004)))(phs, jnp.asarray(poses))
+    np.testing.assert_allclose(np.asarray(st.force), poses[:, 2], rtol=0.01)
     assert np.all(np.asarray(st.speed) < 1e-2)  # residual slide speed (m/s)
 
 
 def test_softest_allowed_phantom_settles_and_softer_is_refused():
-    from jaxus.phantom import contact
     from jaxus.phantom.phantoms import MAX_CONTACT_TIMECONST
 
     soft = make_phantom(contact_timeconst=MAX_CONTACT_TIMECONST)
-    poses = jnp.array([[0.0, 0.0, 20.0, 0.0, 0.0, 0.0], [0.0, 0.0, 20.0, 0.2, 0.2, 0.5]])
-    st = jax.jit(jax.vmap(lambda p: contact.settle(soft, p)))(poses)
+    poses = np.array([[0.0, 0.0, 20.0, 0.0, 0.0, 0.0], [0.0, 0.0, 20.0, 0.2, 0.2, 0.5]])
+    st = _settled(_settle_eq, [soft, soft], poses)
     np.testing.assert_allclose(np.asarray(st.force), 20.0, rtol=0.01)
     with pytest.raises(ValueError, match="contact_timeconst"):
         make_phantom(contact_timeconst=2 * MAX_CONTACT_TIMECONST)
@@ -107,18 +123,17 @@ def test_softest_allowed_phantom_settles_and_softer_is_refused():
 
 @pytest.mark.parametrize("method", ["equilibrium", "dynamic"])
 def test_capped_solver_settles_like_mujocos_defaults(monkeypatch, method):
-    # the capped Newton solver (contact.SOLVER_ITERATIONS) against MuJoCo's 100 / 50 iterations
-    from jaxus.phantom import contact
-
-    poses = jnp.asarray(space.latin_hypercube(jax.random.key(11), 24))
-    names = [NAMES[i % 3] for i in range(24)]
-    phs = stack_phantoms([PHANTOMS[n] for n in names])
+    # the capped Newton solver (contact.SOLVER_ITERATIONS) against MuJoCo's 100 / 50 iterations;
+    # the capped settle is this file's shared program, the full one is compiled under the patch
+    poses = np.asarray(space.latin_hypercube(jax.random.key(11), SETTLE_BATCH))
+    phantoms = [PHANTOMS[NAMES[i % 3]] for i in range(SETTLE_BATCH)]
+    kw = {} if method == "equilibrium" else dict(method="dynamic", steps=60, timestep=0.006)
 
     def settle_all():
-        f = jax.vmap(lambda ph, p: contact.settle(ph, p, method=method, steps=60, timestep=0.006))
-        return jax.jit(f)(phs, poses)
+        f = jax.vmap(lambda ph, p: contact.settle(ph, p, **kw))
+        return jax.jit(f)(stack_phantoms(phantoms), jnp.asarray(poses))
 
-    capped = settle_all()
+    capped = _settled(_settle_eq, phantoms, poses) if method == "equilibrium" else settle_all()
     original = contact.mjx_model
     monkeypatch.setattr(contact, "mjx_model", lambda: original(100, 50))
     full = settle_all()
@@ -135,12 +150,9 @@ def test_equilibrium_settle_is_where_mujoco_comes_to_rest():
     # for 2 s from 2 mm above, one pose at a time, against the MJX root search.
     import mujoco
 
-    from jaxus.phantom import contact
-
     poses = np.asarray(space.latin_hypercube(jax.random.key(5), 9))
     names = [NAMES[i % 3] for i in range(9)]
-    eq = jax.jit(jax.vmap(contact.settle))(stack_phantoms([PHANTOMS[n] for n in names]),
-                                           jnp.asarray(poses))
+    eq = _settled(_settle_eq, [PHANTOMS[n] for n in names], poses)
     m = mujoco.MjModel.from_xml_string(contact.SCENE_XML)
     d = mujoco.MjData(m)
     for i, (name, (x, y, f_z, roll, pitch, yaw)) in enumerate(zip(names, poses, strict=True)):
@@ -367,20 +379,14 @@ def test_section_area_matches_monte_carlo():
 
 
 def test_indentation_does_not_depend_on_probe_mass(monkeypatch):
-    from jaxus.phantom import contact
-
-    poses = jnp.asarray(space.latin_hypercube(jax.random.key(12), 8))
-    phs = stack_phantoms([PHANTOMS[NAMES[i % 3]] for i in range(8)])
-
-    def settle_all():
-        return jax.jit(jax.vmap(contact.settle))(phs, poses)
-
-    light = settle_all()
+    poses = np.asarray(space.latin_hypercube(jax.random.key(12), 8))
+    phantoms = [PHANTOMS[NAMES[i % 3]] for i in range(8)]
+    light = _settled(_settle_eq, phantoms, poses)  # the shared program (the default probe mass)
     original = contact.mjx_model
     monkeypatch.setattr(contact, "mjx_model", lambda: original(contact.SOLVER_ITERATIONS,
                                                                contact.LS_ITERATIONS, mass=1.5))
     assert float(contact.mjx_model().body_mass[2]) == pytest.approx(1.5)
-    heavy = settle_all()
+    heavy = jax.jit(jax.vmap(contact.settle))(stack_phantoms(phantoms), jnp.asarray(poses))
     np.testing.assert_allclose(np.asarray(heavy.force), np.asarray(poses[:, 2]), rtol=0.01)
     np.testing.assert_allclose(np.asarray(heavy.indentation), np.asarray(light.indentation),
                                atol=2e-5)
