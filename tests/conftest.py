@@ -6,14 +6,13 @@ sys.path.insert(0, os.path.dirname(__file__))
 # tests/test_compile_cache.py points the cache at a temporary directory itself
 os.environ.setdefault("JAXUS_COMPILE_CACHE", "off")
 
-# The suite's time is mostly XLA:CPU compiling small programs once each (its runs are tiny), and
-# LLVM's optimisation passes are most of a compile: at backend optimisation level 0 the same
-# programs compile faster (docs/study.md; tests/test_bo.py side by side on the shared 2-core
-# machine: 251 vs 388 CPU-s, 706 vs 1008 s wall). The tests check the same numbers against the same
-# oracles; only the generated machine code is less optimised. Set here, before JAX starts its CPU
-# backend, so the CLI and ROS-node subprocesses inherit it. JAXUS_TEST_XLA_OPT=default runs the
-# suite with XLA's default optimisation instead.
+# JAXUS_TEST_XLA_OPT=fast compiles the suite's programs at XLA:CPU backend optimisation level 0
+# (set here, before JAX starts its CPU backend, so the CLI and ROS-node subprocesses inherit it):
+# compiles are most of the suite's time and LLVM's passes most of a compile (tests/test_bo.py side
+# by side on the shared 2-core machine: 251 vs 388 CPU-s, 706 vs 1008 s wall). Off by default: at
+# level 0 float32 rounding differs, and test_trace_once::test_bo_run_without_bo_steps (rtol 1e-6 on
+# a quality of 3e-4) then fails by 2.4e-6.
 _FAST_XLA = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
-if os.environ.get("JAXUS_TEST_XLA_OPT", "fast") != "default" and \
+if os.environ.get("JAXUS_TEST_XLA_OPT", "default") == "fast" and \
         "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_XLA).strip()
