@@ -334,7 +334,13 @@ def _run_method(config: StudyConfig, method: str, models, variables, dk_params, 
     t0 = time.perf_counter()
     call, how = (compile_cache.exported(base, args, key=f"study-bo:{cache_key}") if cache_key
                  else (base, "off"))
-    lowered = jax.jit(call).trace(*args).lower()
+    try:
+        lowered = jax.jit(call).trace(*args).lower()
+    except Exception:  # noqa: BLE001 - a stored program that does not fit these arguments
+        if how == "off":
+            raise
+        how = "off"
+        lowered = jax.jit(base).trace(*args).lower()
     t1 = time.perf_counter()
     compiled = lowered.compile()
     t2 = time.perf_counter()
