@@ -262,8 +262,8 @@ def exported(fn, args: tuple, key: str, directory: str | os.PathLike | None = No
             return exp.call, "hit"
         except Exception:  # noqa: BLE001 - a corrupt or foreign entry: export anew
             pass
-    in_types = _node_types(jax.tree.structure(args), {})
-    if _register(in_types) is None:
+    in_names = _register(_node_types(jax.tree.structure(args), {}))
+    if in_names is None:
         return fn, "off"
     try:
         exp = export.export(jax.jit(fn))(*args)
@@ -280,6 +280,6 @@ def exported(fn, args: tuple, key: str, directory: str | os.PathLike | None = No
     tmp = blob_file.with_suffix(f".tmp{os.getpid()}")
     tmp.write_bytes(blob)
     os.replace(tmp, blob_file)
-    names = sorted(set(_register(in_types)) | set(out_names))
+    names = sorted(set(in_names) | set(out_names))
     meta_file.write_text(json.dumps({"key": key, "pytree_types": names}))
     return exp.call, "miss"

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import zlib
 
 import jax
 import jax.numpy as jnp
@@ -392,7 +393,7 @@ def test_each_method_runs_once_across_studies(tmp_path, monkeypatch):
         calls.append(method)
         F, P, R = keys.shape[:3]
         T = config.n_init + config.n_steps
-        rng = np.random.default_rng(len(method))
+        rng = np.random.default_rng(zlib.crc32(method.encode()))  # distinct data per method
         q = rng.uniform(0, 1, (F, P, R, T))
         out = {"poses": rng.uniform(0, 1, (F, P, R, T, 6)), "q": q,
                "best_so_far": np.maximum.accumulate(q, -1), "gt": q, "gt_grade": np.ones(q.shape),
