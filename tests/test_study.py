@@ -286,7 +286,10 @@ def test_interrupted_study_resumes_without_recomputing(tmp_path):
     assert [res[s]["cached"] for s in pipeline.STAGES] == [True] * 3 + [False] * 3
     assert (tmp_path / dirs["dataset"][0] / "DONE").stat().st_mtime_ns == mtime
     assert not (tmp_path / dirs["dk"][0] / "partial").exists()  # the half-written stage was redone
-    assert (tmp_path / "summary.json").is_file()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    versions = summary["bo_machine"]["versions"]  # what ran the BO stage, for reproducing it
+    assert versions["numpy"] == np.__version__ and versions["jax"] == jax.__version__
+    assert f"numpy {np.__version__}" in (tmp_path / "report.md").read_text()
     stage_cfg = json.loads((tmp_path / dirs["bo"][0] / "config.json").read_text())
     assert stage_cfg["runs"] == 6 and stage_cfg["upstream"]["dk"] == dirs["dk"][0]
     # a rerun of a finished study computes nothing; more runs recompute only bo + report

@@ -13,6 +13,7 @@ core in ``jaxus.study.loop`` / ``jaxus.study.report``.
 from __future__ import annotations
 
 import dataclasses
+import importlib.metadata
 import json
 import platform
 import shutil
@@ -101,10 +102,25 @@ def _key(config: StudyConfig, stage: str):
     return jax.random.fold_in(jax.random.PRNGKey(config.seed), _SEED_OFFSET[stage])
 
 
+# The libraries whose version can change a study's numbers for the same config and seed (the
+# simulator, the networks, the optimisers); recorded with every stage.
+_VERSIONED = ("jax", "jaxlib", "flax", "optax", "numpy", "mujoco", "mujoco-mjx", "opencv-python-headless")
+
+
+def _versions() -> dict:
+    found = {}
+    for name in _VERSIONED:
+        try:
+            found[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            found[name] = None
+    return found
+
+
 def _machine() -> dict:
     return {"platform": platform.platform(), "python": platform.python_version(),
             "jax": jax.__version__, "devices": [str(d) for d in jax.devices()],
-            "processes": jax.process_count()}
+            "processes": jax.process_count(), "versions": _versions()}
 
 
 # ----------------------------------------------------------------------------------------------

@@ -368,6 +368,16 @@ def timing_lines(bo_timing: dict) -> list[str]:
     return lines
 
 
+def _environment_lines(machine: dict | None) -> list[str]:
+    """The BO stage's machine and library versions (numbers for one config and seed can change
+    with the versions of the simulator and the numerical libraries)."""
+    if not machine:
+        return []
+    versions = ", ".join(f"{k} {v}" for k, v in (machine.get("versions") or {}).items() if v)
+    return [f"- ran on {machine.get('platform')}, Python {machine.get('python')}, devices "
+            f"{', '.join(machine.get('devices', []))}" + (f"; {versions}" if versions else "")]
+
+
 def write_report(d: Path, config, bo_dir: Path, dkdata_dir: Path | None, dk_dir: Path | None,
                  timing: dict | None = None) -> dict:
     """Write summary.json, summary.csv, report.md, fig*.png, traces.npz and config.json into d."""
@@ -381,6 +391,9 @@ def write_report(d: Path, config, bo_dir: Path, dkdata_dir: Path | None, dk_dir:
     tfile = Path(bo_dir) / "timing.json"
     if tfile.is_file():
         summary["bo_timing"] = json.loads(tfile.read_text())
+    done = Path(bo_dir) / "DONE"  # the machine and library versions that ran the BO stage
+    if done.is_file() and done.read_text().strip():
+        summary["bo_machine"] = json.loads(done.read_text()).get("machine")
     (d / "summary.json").write_text(json.dumps(summary, indent=2))
     (d / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
     write_csv(d / "summary.csv", summary)
@@ -408,7 +421,7 @@ def write_report(d: Path, config, bo_dir: Path, dkdata_dir: Path | None, dk_dir:
            methods_table(summary), ""] if summary["best_method"] else []) + [
           "## Per cell", "", _table(summary), "",
           "## Timing (BO stage)", ""] + [f"- {line}" for line in timing_lines(
-              summary.get("bo_timing", {}))] + [
+              summary.get("bo_timing", {}))] + _environment_lines(summary.get("bo_machine")) + [
           "", "## Figures", ""] + [f"![{f}]({f})" for f in figs] + [
           "", "## Definitions", "", summary["definitions"], ""]
     (d / "report.md").write_text("\n".join(md))
