@@ -454,3 +454,9 @@ def test_methods_table_bootstrap_and_winner(tmp_path):
         assert e["best"] in ("deep", "turbo") and e["tied_with_best"] == [
             {"deep": "turbo", "turbo": "deep"}[e["best"]]]
     assert "most HQR samples" in report.winners(s)
+    # no method above the threshold anywhere: no winner is named, and the headline says so
+    q0 = np.minimum(q, 0.8)
+    s0 = report.summarise(q0, np.maximum.accumulate(q0, -1), q0, ["deep", "rbf", "turbo"], ["qc"],
+                          ["P0", "P1"], n_init)
+    assert report.winners(s0).count("no method has an HQR sample") == 2
+    assert "neither DK nor RBF has an HQR sample" in report._headline(s0)

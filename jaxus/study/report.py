@@ -218,6 +218,8 @@ def _headline(summary: dict) -> str:
     for fb, e in summary["feedbacks"].items():
         s = f"- {fb}: DK has {more_or_fewer(e['pct_more_hqr_dk_vs_rbf'])} HQR samples than RBF " \
             f"({e['hqr_samples_dk_mean']:.1f} vs {e['hqr_samples_rbf_mean']:.1f} per run)"
+        if e["hqr_samples_dk_mean"] == 0 and e["hqr_samples_rbf_mean"] == 0:
+            s = f"- {fb}: neither DK nor RBF has an HQR sample (q > 0.8) in any run"
         if "pct_more_hqr_ci95" in e:
             lo, hi = e["pct_more_hqr_ci95"]
             s += f", 95% CI [{lo:.1f}, {hi:.1f}]%"
@@ -257,6 +259,9 @@ def winners(summary: dict) -> str:
     """One line per (feedback, phantom): the method with the most HQR samples and those tied."""
     lines = []
     for cell, e in summary.get("best_method", {}).items():
+        if e["hqr_samples_mean"][e["best"]] == 0:  # a tie at zero names no winner
+            lines.append(f"- {cell}: no method has an HQR sample (q > 0.8) in any run")
+            continue
         tied = (f"; not distinguishable from it (bootstrap 95% CI of the difference includes 0): "
                 f"{', '.join(e['tied_with_best'])}" if e["tied_with_best"] else
                 "; every other method has fewer (CI of the difference excludes 0)")
