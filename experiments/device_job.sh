@@ -8,6 +8,13 @@
 #   bash experiments/device_job.sh wait 560
 set -u
 job=/tmp/job
+# The device returns files up to a size limit (a 14 MB job.tar.gz did not come back): files over
+# 4 MB (the baselines study's traces.npz, say) stay out of the pack and are listed in it; fetch
+# them with a separate call (cp them to $OUT) if needed.
+pack() {
+  (cd "$job" && find out -type f -size +4M > out/left_out.txt)
+  tar czf "$1" -C "$job" --exclude-from="$job/out/left_out.txt" out
+}
 case ${1:?start|wait} in
   start)
     if [ -f "$job/pid" ] && [ ! -f "$job/rc" ] && kill -0 "$(cat "$job/pid")" 2>/dev/null; then
@@ -27,13 +34,13 @@ case ${1:?start|wait} in
       sleep 5; n=$((n + 1))
       if [ $((n % 4)) = 0 ]; then  # refresh what comes back, in case the call is cut off
         cp "$job/log" "$job/out/job.log" 2>/dev/null
-        tar czf "${OUT:-/tmp}/job.tar.gz.tmp" -C "$job" out && mv "${OUT:-/tmp}/job.tar.gz.tmp" "${OUT:-/tmp}/job.tar.gz"
+        pack "${OUT:-/tmp}/job.tar.gz.tmp" && mv "${OUT:-/tmp}/job.tar.gz.tmp" "${OUT:-/tmp}/job.tar.gz"
       fi
     done
     [ -f "$job/rc" ] && echo "job finished rc=$(cat "$job/rc")" || echo "job still running"
     tr '\r' '\n' < "$job/log" | grep -v '/s\]$\|s/[a-z]*\]$' | tail -40
     tr "\r" "\n" < "$job/log" | tail -1
     cp "$job/log" "$job/out/job.log" 2>/dev/null
-    tar czf "${OUT:-/tmp}/job.tar.gz" -C "$job" out
+    pack "${OUT:-/tmp}/job.tar.gz"
     ;;
 esac
