@@ -11,6 +11,21 @@ mask together), as in the paper.
 Batches always have ``batch_size`` rows (the epoch's index list is padded with random extra draws),
 so the step compiles once. Same seed → same batches, flips and numbers, also across a resume: the
 epoch's order depends only on (seed, epoch) and the flip key on (seed, step).
+
+Convergence options (all off by default, so the recipe above runs bit-for-bit as before):
+
+* ``val_fraction``: a stratified share of the training data (by grade; for a U-Net without
+  ``labels``, by empty/non-empty mask) is held out and evaluated after every epoch (eval mode):
+  validation loss (the training loss) and metric (accuracy for a classifier, the mean per-image
+  hard Dice of ``σ(logit) > 0.5`` for a U-Net, as in Table II). The best epoch's weights are
+  kept and returned.
+* ``patience``: stop once ``patience`` epochs in a row have not improved the monitored value
+  (``monitor``: "metric", higher is better, or "loss", lower is better) by more than
+  ``min_delta``; the best epoch is the first one that reached the best value.
+* ``schedule="cosine"``: linear warm-up from 0 over ``warmup_epochs`` to the peak rate, then
+  cosine decay to ``lr_end_factor`` × peak at the last of ``epochs`` (replaces reduce-on-plateau).
+* ``lr_base_batch``: the linear scaling rule (Goyal et al. 2017): the peak rate is
+  ``lr · batch_size / lr_base_batch``, for a larger batch than the recipe's.
 """
 
 from __future__ import annotations
@@ -38,7 +53,15 @@ __all__ = [
     "TrainConfig",
     "TrainState",
     "default_train_config",
+    "effective_lr",
+    "learning_rate",
     "make_optimizer",
+    "stratified_shuffle_splits",
+    "validation_split",
+    "EarlyStop",
+    "early_stop_update",
+    "hard_dice",
+    "evaluate",
     "epoch_indices",
     "make_train_step",
     "fit",
@@ -66,6 +89,14 @@ class TrainConfig:
       balanced: class-balanced sampling (classifier).
       flip: random horizontal flips.
       seed: everything random derives from it.
+      val_fraction: held-out stratified share for per-epoch validation (0: none).
+      patience: early stopping after this many epochs without improvement (0: never; needs
+        ``val_fraction > 0``).
+      monitor, min_delta: "metric" (accuracy | Dice, maximised) or "loss" (minimised); the
+        improvement that counts.
+      schedule: "plateau" (the recipe) or "cosine" (warm-up + cosine decay over ``epochs``).
+      warmup_epochs, lr_end_factor: the cosine schedule's warm-up and final rate / peak rate.
+      lr_base_batch: if > 0, the rate is scaled linearly: ``lr · batch_size / lr_base_batch``.
     """
 
     epochs: int = 100
@@ -80,6 +111,21 @@ class TrainConfig:
     balanced: bool = True
     flip: bool = True
     seed: int = 0
+    val_fraction: float = 0.0
+    patience: int = 0
+    monitor: str = "metric"
+    min_delta: float = 0.0
+    schedule: str = "plateau"
+    warmup_epochs: int = 0
+    lr_end_factor: float = 0.0
+    lr_base_batch: int = 0
+
+
+# fields added after checkpoints were first written: a checkpoint without them was written with
+# these values (so the study's interrupted stages still resume)
+_ADDED_DEFAULTS = {f: getattr(TrainConfig, f) for f in (
+    "val_fraction", "patience", "monitor", "min_delta", "schedule", "warmup_epochs",
+    "lr_end_factor", "lr_base_batch")}
 
 
 def default_train_config(kind: str, **overrides) -> TrainConfig:
@@ -99,14 +145,48 @@ class TrainState(NamedTuple):
     step: jax.Array
 
 
+def effective_lr(cfg: TrainConfig) -> float:
+    """Peak learning rate: ``lr``, or ``lr · batch_size / lr_base_batch`` (linear scaling rule)."""
+    if cfg.lr_base_batch > 0:
+        return cfg.lr * cfg.batch_size / cfg.lr_base_batch
+    return cfg.lr
+
+
+def learning_rate(cfg: TrainConfig, steps_per_epoch: int):
+    """The rate SGD/Adam is built with: a float (plateau) or an optax schedule of the step t.
+
+    Cosine, with peak η = :func:`effective_lr`, W = warmup_epochs · steps_per_epoch warm-up steps,
+    T = epochs · steps_per_epoch steps in all and η_end = lr_end_factor · η (optax's
+    ``warmup_cosine_decay_schedule`` from 0)::
+
+        η_t = η · t / W                                          for t < W
+        η_t = η_end + (η − η_end) · ½ (1 + cos(π (t − W) / (T − W)))    for W ≤ t ≤ T, η_end after
+    """
+    lr = effective_lr(cfg)
+    if cfg.schedule == "plateau":
+        return lr
+    if cfg.schedule != "cosine":
+        raise ValueError(f"unknown schedule {cfg.schedule!r}; use plateau|cosine")
+    total = max(1, cfg.epochs * steps_per_epoch)
+    warm = min(cfg.warmup_epochs * steps_per_epoch, total - 1)
+    return optax.warmup_cosine_decay_schedule(0.0, lr, warm, total, lr * cfg.lr_end_factor)
+
+
 def make_optimizer(cfg: TrainConfig, steps_per_epoch: int) -> optax.GradientTransformationExtraArgs:
-    """decay → SGD/Adam → reduce-on-plateau (fed the loss via ``update(..., value=loss)``)."""
+    """decay → SGD/Adam → reduce-on-plateau (fed the loss via ``update(..., value=loss)``).
+
+    With ``schedule="cosine"``: decay → SGD/Adam with the schedule of :func:`learning_rate`, no
+    plateau reduction.
+    """
+    lr = learning_rate(cfg, steps_per_epoch)
     if cfg.optimizer == "sgd":
-        opt = optax.sgd(cfg.lr, momentum=cfg.momentum or None)
+        opt = optax.sgd(lr, momentum=cfg.momentum or None)
     elif cfg.optimizer == "adam":
-        opt = optax.adam(cfg.lr)
+        opt = optax.adam(lr)
     else:
         raise ValueError(f"unknown optimizer {cfg.optimizer!r}; use sgd|adam")
+    if cfg.schedule == "cosine":
+        return optax.chain(optax.add_decayed_weights(cfg.weight_decay), opt)
     return optax.chain(
         optax.add_decayed_weights(cfg.weight_decay),
         opt,
@@ -134,6 +214,84 @@ def epoch_indices(labels: np.ndarray, cfg: TrainConfig, epoch: int) -> np.ndarra
     return idx.reshape(steps, cfg.batch_size)
 
 
+def stratified_shuffle_splits(labels: np.ndarray, n_splits: int = 10, test_size: float = 0.1,
+                              seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``n_splits`` independent (train_idx, test_idx) splits, each class split in proportion.
+
+    Per class c with n_c members, round(test_size · n_c) (at least 1 when n_c > 1) go to test.
+    """
+    labels = np.asarray(labels)
+    rng = np.random.default_rng(seed)
+    splits = []
+    for _ in range(n_splits):
+        test = []
+        for c in np.unique(labels):
+            idx = np.flatnonzero(labels == c)
+            k = int(round(test_size * len(idx)))
+            k = max(k, 1) if len(idx) > 1 else 0
+            test.append(rng.permutation(idx)[:k])
+        test = np.sort(np.concatenate(test))
+        train = np.setdiff1d(np.arange(len(labels)), test)
+        splits.append((train, test))
+    return splits
+
+
+def validation_split(strata: np.ndarray, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(train_idx, val_idx) of ``fit``'s validation: one stratified split of share
+    ``cfg.val_fraction`` of the (n,) ``strata``, seeded by ``cfg.seed``."""
+    return stratified_shuffle_splits(strata, 1, cfg.val_fraction, seed=cfg.seed)[0]
+
+
+class EarlyStop(NamedTuple):
+    """Early-stopping state after an epoch: best monitored value, its epoch (1-based; 0 = none
+    yet) and the number of epochs since it (``bad``)."""
+
+    best: float = math.nan
+    best_epoch: int = 0
+    bad: int = 0
+
+
+def early_stop_update(es: EarlyStop, value: float, epoch: int, cfg: TrainConfig
+                      ) -> tuple[EarlyStop, bool, bool]:
+    """Fold epoch ``epoch``'s (1-based) monitored ``value`` into ``es``.
+
+    Improvement: ``value > best + min_delta`` (monitor "metric") or ``value < best − min_delta``
+    ("loss"); the first epoch always improves. Stop when ``patience > 0`` and ``bad ≥ patience``.
+    Returns ``(es, improved, stop)``.
+    """
+    if cfg.monitor not in ("metric", "loss"):
+        raise ValueError(f"unknown monitor {cfg.monitor!r}; use metric|loss")
+    sign = 1.0 if cfg.monitor == "metric" else -1.0
+    improved = (es.best_epoch == 0 or (math.isnan(es.best) and not math.isnan(value))
+                or sign * (value - es.best) > cfg.min_delta)
+    es = EarlyStop(value, epoch, 0) if improved else es._replace(bad=es.bad + 1)
+    return es, improved, cfg.patience > 0 and es.bad >= cfg.patience
+
+
+def hard_dice(masks: np.ndarray, prob: np.ndarray, threshold: float = 0.5) -> np.ndarray:
+    """(n,) per-image Dice (2|A∩B| + 1)/(|A| + |B| + 1) of ``prob > threshold`` vs ``masks > 0``,
+    both (n, H, W) (smoothing 1: an empty mask predicted empty scores 1)."""
+    t = np.asarray(masks) > 0
+    p = np.asarray(prob) > threshold
+    inter = np.sum(p & t, axis=(1, 2))
+    return (2 * inter + 1.0) / (np.sum(t, axis=(1, 2)) + np.sum(p, axis=(1, 2)) + 1.0)
+
+
+def evaluate(model, variables, images: np.ndarray, targets: np.ndarray, loss: str) -> dict:
+    """Eval-mode loss and metric on (n, S, S) uint8 ``images``.
+
+    targets: (n,) classes 0..4 (``loss="ce"``: metric = accuracy) or (n, S, S) {0,1} masks
+    (metric = mean :func:`hard_dice`). Returns ``{"loss": float, "metric": float}``.
+    """
+    out = predict(model, variables, images)
+    if loss == "ce":
+        return {"loss": float(cross_entropy_loss(jnp.asarray(out), jnp.asarray(targets))),
+                "metric": float(np.mean(out.argmax(axis=1) == targets))}
+    val = segmentation_loss(loss, jnp.asarray(targets, jnp.float32), jnp.asarray(out))
+    # σ(logit) > 0.5 ⇔ logit > 0, without overflow in exp
+    return {"loss": float(val), "metric": float(np.mean(hard_dice(targets, out, threshold=0.0)))}
+
+
 def _inputs(model, images_u8: jax.Array) -> jax.Array:
     return preprocess_batch(images_u8.astype(jnp.float32) / 255.0, model.config.input)
 
@@ -142,11 +300,14 @@ def make_train_step(model, cfg: TrainConfig, steps_per_epoch: int, segmentation:
     """Jitted ``(state, images_u8 (B,S,S), targets, key) -> (state, loss)``.
 
     targets: (B,) class indices 0..4 (classifier) or (B, S, S) {0,1} masks (U-Net). Cached on
-    (model, cfg without seed/epochs, steps_per_epoch, segmentation), so folds and resumes with the
-    same shapes reuse one compiled step.
+    (model, the cfg fields the step depends on, steps_per_epoch, segmentation), so folds and
+    resumes with the same shapes reuse one compiled step.
     """
-    return _train_step(model, dataclasses.replace(cfg, seed=0, epochs=0), steps_per_epoch,
-                       segmentation)
+    key = dataclasses.replace(cfg, seed=0, val_fraction=0.0, patience=0, monitor="metric",
+                              min_delta=0.0)
+    if cfg.schedule == "plateau":  # the cosine schedule's length depends on epochs
+        key = dataclasses.replace(key, epochs=0)
+    return _train_step(model, key, steps_per_epoch, segmentation)
 
 
 @functools.lru_cache(maxsize=16)
@@ -179,13 +340,19 @@ def _train_step(model, cfg: TrainConfig, steps_per_epoch: int, segmentation: boo
     return jax.jit(step, donate_argnums=0)
 
 
-def _save_checkpoint(ckpt_dir: Path, state: TrainState, progress: dict) -> None:
+def _step_of(blob) -> int:
+    return int((blob["state"] if isinstance(blob, dict) else blob).step)
+
+
+def _save_checkpoint(ckpt_dir: Path, blob, progress: dict) -> None:
+    """``blob``: the TrainState, or ``{"state", "best"}`` with validation (one file, so the best
+    weights and the state cannot come apart)."""
     # state first, progress second, each replaced atomically; a kill between the two leaves a
     # state one epoch ahead of progress.json, which _load_checkpoint detects by the step count
     ckpt_dir.mkdir(parents=True, exist_ok=True)
-    blob = serialization.to_bytes(jax.device_get(state))
-    progress = {**progress, "step": int(state.step)}
-    for name, data, mode in (("state.msgpack", blob, "wb"),
+    payload = serialization.to_bytes(jax.device_get(blob))
+    progress = {**progress, "step": _step_of(blob)}
+    for name, data, mode in (("state.msgpack", payload, "wb"),
                              ("progress.json", json.dumps(progress), "w")):
         tmp = ckpt_dir / (name + ".tmp")
         with open(tmp, mode) as f:
@@ -193,14 +360,14 @@ def _save_checkpoint(ckpt_dir: Path, state: TrainState, progress: dict) -> None:
         os.replace(tmp, ckpt_dir / name)
 
 
-def _load_checkpoint(ckpt_dir: Path, template: TrainState):
+def _load_checkpoint(ckpt_dir: Path, template):
     sf, pf = ckpt_dir / "state.msgpack", ckpt_dir / "progress.json"
     if not (sf.is_file() and pf.is_file()):
         return None
     state = serialization.from_bytes(template, sf.read_bytes())
     progress = json.loads(pf.read_text())
-    if "step" in progress and int(state.step) != progress["step"]:
-        raise RuntimeError(f"{ckpt_dir}: state.msgpack (step {int(state.step)}) and progress.json "
+    if "step" in progress and _step_of(state) != progress["step"]:
+        raise RuntimeError(f"{ckpt_dir}: state.msgpack (step {_step_of(state)}) and progress.json "
                            f"(step {progress['step']}) disagree (interrupted while saving); delete "
                            "the directory to restart training")
     return jax.tree.map(jnp.asarray, state), progress
@@ -209,7 +376,8 @@ def _load_checkpoint(ckpt_dir: Path, template: TrainState):
 def run_fingerprint(model, images: np.ndarray, targets: np.ndarray, labels: np.ndarray,
                     cfg: TrainConfig) -> dict:
     """What a resume must match: the training config (all fields but ``epochs``, which a resume
-    may extend), sha256 of the model definition, and sha256 of the training data (images,
+    may extend under the plateau schedule; the cosine schedule's length is ``epochs``, so there it
+    must match too), sha256 of the model definition, and sha256 of the training data (images,
     targets, sampler labels: bytes, dtype and shape)."""
     def digest(*arrays) -> str:
         h = hashlib.sha256()
@@ -220,7 +388,8 @@ def run_fingerprint(model, images: np.ndarray, targets: np.ndarray, labels: np.n
         return h.hexdigest()[:16]
 
     tc = dataclasses.asdict(cfg)
-    tc.pop("epochs")
+    if cfg.schedule == "plateau":
+        tc.pop("epochs")
     return {"train_config": tc, "model": hashlib.sha256(repr(model).encode()).hexdigest()[:16],
             "data": digest(images, targets, labels)}
 
@@ -232,14 +401,27 @@ def _check_fingerprint(ckpt_dir: Path, progress: dict, want: dict) -> None:
                                  "older jaxus); delete it or start fresh (--fresh)")
     diffs = []
     for k, v in want["train_config"].items():
-        if have["train_config"].get(k) != v:
-            diffs.append(f"{k} {have['train_config'].get(k)!r} != {v!r}")
+        old = have["train_config"].get(k, _ADDED_DEFAULTS.get(k))
+        if old != v:
+            diffs.append(f"{k} {old!r} != {v!r}")
     for k in ("model", "data"):
         if have.get(k) != want[k]:
             diffs.append(f"{k} differs")
     if diffs:
         raise CheckpointMismatch(f"{ckpt_dir}: checkpoint was written by another run ("
                                  + "; ".join(diffs) + "); delete it or start fresh (--fresh)")
+
+
+def _strata(labels: np.ndarray, targets: np.ndarray, segmentation: bool) -> np.ndarray:
+    """(n,) classes for the validation split: 1-D labels, else empty/non-empty mask."""
+    if labels.ndim == 1 or not segmentation:
+        return labels
+    return targets.reshape(len(targets), -1).any(axis=1).astype(np.int32)
+
+
+def _host_copy(variables):
+    # a copy on the host: the jitted step donates the state's buffers
+    return jax.tree.map(lambda x: np.array(x, copy=True), jax.device_get(variables))
 
 
 def fit(model, images: np.ndarray, targets: np.ndarray, cfg: TrainConfig, *,
@@ -250,19 +432,33 @@ def fit(model, images: np.ndarray, targets: np.ndarray, cfg: TrainConfig, *,
     Args:
       model: ``Classifier`` (targets: (n,) grades 1..5) or ``UNet`` (targets: (n, S, S) masks).
       images: (n, S, S) uint8.
-      labels: (n,) used by the balanced sampler (default: ``targets`` for a classifier).
+      labels: (n,) used by the balanced sampler and to stratify the validation split (default:
+        ``targets`` for a classifier; a U-Net without labels is stratified by empty mask).
       variables: initial variables (default: ``init_variables(model, cfg.seed)``).
       ckpt_dir: if given, a checkpoint is written after every epoch and training resumes from it
         when it was written by the same run (:func:`run_fingerprint`: config but epochs, model,
-        data); a checkpoint of another run raises :class:`CheckpointMismatch`.
+        data); a checkpoint of another run raises :class:`CheckpointMismatch`. With validation
+        it also holds the best epoch's weights and the early-stopping state, so a resumed run
+        gives the numbers of an uninterrupted one.
       fresh: ignore (overwrite) an existing checkpoint in ``ckpt_dir``.
     Returns:
-      variables ``{"params", "batch_stats"}`` and history ``{"loss": [epoch-mean losses]}``.
+      variables ``{"params", "batch_stats"}`` (with ``val_fraction > 0``: the best epoch's) and
+      history ``{"loss": [epoch-mean training losses]}``; with validation also ``val_loss`` and
+      ``val_metric`` per epoch and ``val``: {metric, monitor, best_epoch (1-based), best,
+      epochs_run, stopped_early, n_train, n_val}.
     """
     segmentation = targets.ndim == 3
     if not segmentation:
         targets = np.asarray(targets, np.int32) - 1  # grades 1..5 -> classes 0..4
     labels = targets if labels is None else np.asarray(labels)
+    fingerprint = run_fingerprint(model, images, targets, labels, cfg)
+    validate = cfg.val_fraction > 0
+    if cfg.patience > 0 and not validate:
+        raise ValueError("early stopping (patience > 0) needs a validation split (val_fraction > 0)")
+    if validate:
+        tr, va = validation_split(_strata(labels, targets, segmentation), cfg)
+        images, targets, labels, val_images, val_targets = (
+            images[tr], targets[tr], labels[tr], images[va], targets[va])
     steps = max(1, math.ceil(len(images) / cfg.batch_size))
     tx = make_optimizer(cfg, steps)
     key = jax.random.key(cfg.seed)
@@ -270,18 +466,25 @@ def fit(model, images: np.ndarray, targets: np.ndarray, cfg: TrainConfig, *,
         variables = init_variables(model, cfg.seed)
     state = TrainState(variables["params"], variables.get("batch_stats", {}),
                        tx.init(variables["params"]), jnp.zeros((), jnp.int32))
-    history: dict[str, list] = {"loss": []}
+    history: dict[str, Any] = {"loss": []}
+    es, best, stopped = EarlyStop(), None, False
+    if validate:
+        history.update(val_loss=[], val_metric=[])
+        best = _host_copy({"params": state.params, "batch_stats": state.batch_stats})
     start = 0
     ckpt_dir = None if ckpt_dir is None else Path(ckpt_dir)
-    fingerprint = run_fingerprint(model, images, targets, labels, cfg)
     if ckpt_dir is not None and not fresh:
         pf = ckpt_dir / "progress.json"
         if pf.is_file():
             _check_fingerprint(ckpt_dir, json.loads(pf.read_text()), fingerprint)
-        restored = _load_checkpoint(ckpt_dir, state)
+        restored = _load_checkpoint(ckpt_dir, {"state": state, "best": best} if validate else state)
         if restored is not None:
-            state, prog = restored
+            blob, prog = restored
             start, history = prog["epoch"], prog["history"]
+            state = blob["state"] if validate else blob
+            if validate:
+                best = _host_copy(blob["best"])
+                es, stopped = EarlyStop(**prog["early_stop"]), prog["stopped"]
     step_fn = make_train_step(model, cfg, steps, segmentation)
     bar = None
     if progress:
@@ -290,6 +493,8 @@ def fit(model, images: np.ndarray, targets: np.ndarray, cfg: TrainConfig, *,
         bar = tqdm(total=cfg.epochs * steps, initial=start * steps, desc=desc, unit="step")
     flip_key = jax.random.fold_in(key, 2)
     for epoch in range(start, cfg.epochs):
+        if stopped:
+            break
         losses = []
         for b in epoch_indices(labels, cfg, epoch):
             k = jax.random.fold_in(flip_key, int(epoch * steps + len(losses)))
@@ -298,14 +503,33 @@ def fit(model, images: np.ndarray, targets: np.ndarray, cfg: TrainConfig, *,
             if bar is not None:
                 bar.update(1)
         history["loss"].append(float(jnp.mean(jnp.stack(losses))))
+        post = dict(epoch=epoch + 1, loss=f"{history['loss'][-1]:.4f}")
+        if validate:
+            current = {"params": state.params, "batch_stats": state.batch_stats}
+            ev = evaluate(model, current, val_images, val_targets, cfg.loss)
+            history["val_loss"].append(ev["loss"])
+            history["val_metric"].append(ev["metric"])
+            es, improved, stopped = early_stop_update(es, ev[cfg.monitor], epoch + 1, cfg)
+            if improved:
+                best = _host_copy(current)
+            history["val"] = {"metric": "dice" if segmentation else "accuracy",
+                              "monitor": cfg.monitor, "best_epoch": es.best_epoch,
+                              "best": es.best, "epochs_run": epoch + 1, "stopped_early": stopped,
+                              "n_train": len(images), "n_val": len(val_images)}
+            post.update(val=f"{ev['metric']:.4f}", best=es.best_epoch)
         if bar is not None:
-            bar.set_postfix(epoch=epoch + 1, loss=f"{history['loss'][-1]:.4f}")
+            bar.set_postfix(**post)
         if ckpt_dir is not None:
-            _save_checkpoint(ckpt_dir, state, {"epoch": epoch + 1, "history": history,
-                                               "train_config": dataclasses.asdict(cfg),
-                                               "fingerprint": fingerprint})
+            prog = {"epoch": epoch + 1, "history": history,
+                    "train_config": dataclasses.asdict(cfg), "fingerprint": fingerprint}
+            if validate:
+                prog.update(early_stop=es._asdict(), stopped=stopped)
+            _save_checkpoint(ckpt_dir, {"state": state, "best": best} if validate else state,
+                             prog)
     if bar is not None:
         bar.close()
+    if validate:
+        return jax.tree.map(jnp.asarray, best), history
     return {"params": state.params, "batch_stats": state.batch_stats}, history
 
 
