@@ -30,6 +30,20 @@ def _model_args(p) -> None:
     p.add_argument("--lr", type=float, default=None, help="default 5e-3 (SGD) / 1e-3 (U-Net Adam)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
+    g = p.add_argument_group("convergence (off by default: the recipe as it is)")
+    g.add_argument("--val-fraction", type=float, default=None,
+                   help="hold out this stratified share of the training data, validated every "
+                        "epoch; the best epoch's weights are kept")
+    g.add_argument("--patience", type=int, default=None,
+                   help="stop after this many epochs without a better validation value")
+    g.add_argument("--monitor", choices=["metric", "loss"], default=None,
+                   help="early-stopping value: metric (accuracy | Dice; default) or val loss")
+    g.add_argument("--min-delta", type=float, default=None, help="smallest improvement (0)")
+    g.add_argument("--schedule", choices=["plateau", "cosine"], default=None,
+                   help="plateau (the recipe) or linear warm-up + cosine decay over --epochs")
+    g.add_argument("--warmup-epochs", type=int, default=None, help="cosine warm-up epochs (0)")
+    g.add_argument("--lr-scale", choices=["none", "linear"], default="none",
+                   help="linear: lr x batch-size / 16 (the recipe's batch)")
 
 
 def add_subcommands(sub) -> None:
@@ -87,8 +101,12 @@ def _overrides(args, kind: str) -> dict:
 
 def _train_overrides(args) -> dict:
     d = dict(epochs=args.epochs, batch_size=args.batch_size, seed=args.seed)
-    if args.lr is not None:
-        d["lr"] = args.lr
+    for name in ("lr", "val_fraction", "patience", "monitor", "min_delta", "schedule",
+                 "warmup_epochs"):
+        if getattr(args, name) is not None:
+            d[name] = getattr(args, name)
+    if args.lr_scale == "linear":
+        d["lr_base_batch"] = 16
     return d
 
 
@@ -148,7 +166,10 @@ def _eval(args) -> int:
         res["wall_s"] = time.perf_counter() - t0
         res["machine"] = _machine()
         res["command"] = " ".join(sys.argv)
-        return cv.write_tables(res, args.out)
+        paths = cv.write_tables(res, args.out)
+        if any(t and "val_metric" in t[0] for t in res["training"].values()):
+            paths["curves"] = cv.plot_curves(res, Path(args.out) / "val_curves.png")
+        return paths
 
     res = cv.run_cv(arrays, folds=args.folds, configs=configs, model_overrides=mo,
                     train_overrides=_train_overrides(args), test_size=args.test_size,
@@ -157,6 +178,8 @@ def _eval(args) -> int:
     for name in ("table1", "table2"):
         if name in paths:
             print(f"\n{name} ({paths[name]}):\n{paths[name].read_text()}")
+    if "curves" in paths:
+        print(f"validation curves: {paths['curves']}")
     print(f"wall time {res['wall_s']:.1f} s")
     return 0
 

@@ -26,7 +26,13 @@ import jax
 import numpy as np
 
 from jaxus.iqe_flax.estimator import build_model, default_config
-from jaxus.iqe_flax.train import default_train_config, fit, predict
+from jaxus.iqe_flax.train import (
+    default_train_config,
+    fit,
+    hard_dice,
+    predict,
+    stratified_shuffle_splits,
+)
 
 __all__ = [
     "CV_CONFIGS",
@@ -38,6 +44,8 @@ __all__ = [
     "table1",
     "table2",
     "write_tables",
+    "training_summary",
+    "plot_curves",
 ]
 
 # name -> (estimator kind, training loss)
@@ -47,28 +55,6 @@ CV_CONFIGS = {
     "dc": ("unet", "dc"),
     "djb": ("unet", "djb"),
 }
-
-
-def stratified_shuffle_splits(labels: np.ndarray, n_splits: int = 10, test_size: float = 0.1,
-                              seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
-    """``n_splits`` independent (train_idx, test_idx) splits, each class split in proportion.
-
-    Per class c with n_c members, round(test_size · n_c) (at least 1 when n_c > 1) go to test.
-    """
-    labels = np.asarray(labels)
-    rng = np.random.default_rng(seed)
-    splits = []
-    for _ in range(n_splits):
-        test = []
-        for c in np.unique(labels):
-            idx = np.flatnonzero(labels == c)
-            k = int(round(test_size * len(idx)))
-            k = max(k, 1) if len(idx) > 1 else 0
-            test.append(rng.permutation(idx)[:k])
-        test = np.sort(np.concatenate(test))
-        train = np.setdiff1d(np.arange(len(labels)), test)
-        splits.append((train, test))
-    return splits
 
 
 def classification_metrics(y_true: np.ndarray, y_pred: np.ndarray, k: int = 5) -> dict:
@@ -110,7 +96,7 @@ def segmentation_metrics(masks: np.ndarray, prob: np.ndarray, threshold: float =
     f1 = 2 * prec * rec / (prec + rec) if prec + rec else 0.0
     inter = np.sum(p & t, axis=(1, 2))
     st, sp = np.sum(t, axis=(1, 2)), np.sum(p, axis=(1, 2))
-    dice = (2 * inter + 1.0) / (st + sp + 1.0)
+    dice = hard_dice(t, p)
     iou = (inter + 1.0) / (st + sp - inter + 1.0)
     return {"P": float(prec), "R": float(rec), "F1": float(f1), "DC": float(dice.mean()),
             "IoU": float(iou.mean())}
@@ -127,13 +113,15 @@ def run_cv(arrays, folds: int = 10, configs=tuple(CV_CONFIGS), model_overrides=N
       on_fold: called as ``on_fold(res)`` after every fold with the results so far (e.g. to write
         the tables incrementally, so a run cut short still leaves its finished folds).
     Returns:
-      ``{"folds": {name: [metrics per fold]}, "seconds": {name: [s per fold]}, "config": ...}``.
+      ``{"folds": {name: [metrics per fold]}, "seconds": {name: [s per fold]}, "training": {name:
+      [:func:`training_summary` per fold]}, "config": ...}``.
     """
     model_overrides = dict(model_overrides or {})
     train_overrides = dict(train_overrides or {})
     size = arrays.images.shape[1]
     splits = stratified_shuffle_splits(arrays.grades, folds, test_size, seed)
-    res = {"folds": {n: [] for n in configs}, "seconds": {n: [] for n in configs}}
+    res = {"folds": {n: [] for n in configs}, "seconds": {n: [] for n in configs},
+           "training": {n: [] for n in configs}}
     res["config"] = {"folds": folds, "test_size": test_size, "seed": seed, "image_size": size,
                      "n_images": len(arrays), "model_overrides": _jsonable(model_overrides),
                      "train_overrides": train_overrides, "folds_done": 0}
@@ -153,23 +141,79 @@ def run_cv(arrays, folds: int = 10, configs=tuple(CV_CONFIGS), model_overrides=N
             if kind == "unet":
                 if arrays.masks is None:
                     raise ValueError("segmentation CV needs masks in the dataset")
-                v, _ = fit(model, arrays.images[tr], arrays.masks[tr], tcfg, progress=progress,
-                           desc=f"fold {f + 1}/{folds} {name}")
+                # grades stratify the validation split (the unbalanced sampler uses only their count)
+                v, hist = fit(model, arrays.images[tr], arrays.masks[tr], tcfg,
+                              labels=arrays.grades[tr], progress=progress,
+                              desc=f"fold {f + 1}/{folds} {name}")
                 prob = jax.nn.sigmoid(predict(model, v, arrays.images[te]))
                 m = segmentation_metrics(arrays.masks[te], np.asarray(prob))
             else:
-                v, _ = fit(model, arrays.images[tr], arrays.grades[tr], tcfg, progress=progress,
-                           desc=f"fold {f + 1}/{folds} {name}")
+                v, hist = fit(model, arrays.images[tr], arrays.grades[tr], tcfg,
+                              progress=progress, desc=f"fold {f + 1}/{folds} {name}")
                 pred = predict(model, v, arrays.images[te]).argmax(axis=1) + 1
                 m = classification_metrics(arrays.grades[te], pred)
             dt = time.perf_counter() - t0
             res["folds"][name].append(m)
             res["seconds"][name].append(dt)
-            log(f"fold {f + 1}/{folds} {name}: {json.dumps(m.get('avg', m))} ({dt:.1f} s)")
+            res["training"][name].append(training_summary(hist))
+            stop = res["training"][name][-1]
+            extra = (f", best epoch {stop['best_epoch']}/{stop['epochs_run']} val "
+                     f"{stop['metric']} {stop['best']:.4f}" if "best_epoch" in stop else "")
+            log(f"fold {f + 1}/{folds} {name}: {json.dumps(m.get('avg', m))} ({dt:.1f} s{extra})")
         res["config"]["folds_done"] = f + 1
         if on_fold is not None:
             on_fold(res)
     return res
+
+
+def training_summary(history: dict) -> dict:
+    """One fold's training record for folds.json from :func:`fit`'s history.
+
+    ``{"epochs_run", "loss": [per epoch]}``, and with validation ``"val_loss"``, ``"val_metric"``
+    (per epoch), ``"metric"`` (accuracy | dice), ``"monitor"``, ``"best_epoch"`` (1-based),
+    ``"best"`` (monitored value there), ``"best_val_metric"``, ``"stopped_early"``, ``"n_train"``,
+    ``"n_val"``.
+    """
+    out = {"epochs_run": len(history["loss"]), "loss": list(history["loss"])}
+    if "val" in history:
+        out.update(history["val"], val_loss=list(history["val_loss"]),
+                   val_metric=list(history["val_metric"]))
+        out["best_val_metric"] = history["val_metric"][history["val"]["best_epoch"] - 1]
+    return out
+
+
+def plot_curves(res, path) -> Path:
+    """Write a PNG of the per-epoch curves of every configuration and fold (one panel per
+    configuration: validation metric, or the training loss where there was no validation; the
+    best epoch marked), from :func:`run_cv`'s result or a ``folds.json`` path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not isinstance(res, dict):
+        res = json.loads(Path(res).read_text())
+    runs = {n: t for n, t in res.get("training", {}).items() if t}
+    fig, axes = plt.subplots(1, max(1, len(runs)), figsize=(4 * max(1, len(runs)), 3.2),
+                             squeeze=False)
+    for ax, (name, folds) in zip(axes[0], runs.items(), strict=False):
+        for f, t in enumerate(folds):
+            y = t.get("val_metric") or t["loss"]
+            line, = ax.plot(np.arange(1, len(y) + 1), y, lw=1, label=f"fold {f + 1}")
+            if "best_epoch" in t:
+                ax.plot(t["best_epoch"], y[t["best_epoch"] - 1], "o", color=line.get_color())
+        ax.set_title(f"{name} ({CV_CONFIGS[name][0]})", fontsize=9)
+        ax.set_xlabel("epoch")
+        ax.set_ylabel(f"validation {folds[0]['metric']}" if "metric" in folds[0] else
+                      "training loss")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
 
 
 def _jsonable(d):
