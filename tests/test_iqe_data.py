@@ -176,20 +176,37 @@ def test_tiny_unet_overfits(ds):
     assert cv.segmentation_metrics(a.masks, prob)["DC"] > 0.5
 
 
-def test_resume_gives_the_same_numbers(ds, tmp_path):
+@pytest.mark.parametrize("early_stop", [False, True])
+def test_resume_gives_the_same_numbers(ds, tmp_path, early_stop):
     a = data.load(ds, 32)
     m = build_model("classifier-ssop", default_config("classifier-ssop", **TINY_CLS))
     cfg3 = train.default_train_config("classifier-ssop", epochs=3, **dict(FAST, flip=True))
+    if early_stop:  # validation + early stopping: the best weights and the stop survive a resume
+        cfg3 = dataclasses.replace(cfg3, epochs=20, val_fraction=0.25, patience=4, batch_size=8)
     v_straight, h_straight = train.fit(m, a.images, a.grades, cfg3, progress=False)
-    train.fit(m, a.images, a.grades, dataclasses.replace(cfg3, epochs=2),
+    cut = 2
+    if early_stop:
+        # cut between the best epoch and the stop, so the resume must bring back the best
+        # weights and the epochs-since-best count from the checkpoint
+        cut = h_straight["val"]["best_epoch"] + 1
+        assert h_straight["val"]["stopped_early"] and cut < h_straight["val"]["epochs_run"]
+    train.fit(m, a.images, a.grades, dataclasses.replace(cfg3, epochs=cut),
               ckpt_dir=tmp_path / "ck", progress=False)
-    assert json.loads((tmp_path / "ck" / "progress.json").read_text())["epoch"] == 2
+    assert json.loads((tmp_path / "ck" / "progress.json").read_text())["epoch"] == cut
     v_resumed, h_resumed = train.fit(m, a.images, a.grades, cfg3, ckpt_dir=tmp_path / "ck",
                                      progress=False)
-    np.testing.assert_allclose(h_resumed["loss"], h_straight["loss"], rtol=1e-5)
-    for x, y in zip(np.concatenate([np.ravel(t) for t in _leaves(v_resumed)]),
-                    np.concatenate([np.ravel(t) for t in _leaves(v_straight)]), strict=True):
-        assert abs(x - y) <= 1e-5 + 1e-4 * abs(y)
+    runs = [(v_resumed, h_resumed)]
+    if early_stop:
+        assert h_resumed["val"] == h_straight["val"]
+        np.testing.assert_allclose(h_resumed["val_metric"], h_straight["val_metric"], rtol=1e-6)
+        # a rerun after the stop trains nothing and returns the best weights again
+        runs.append(train.fit(m, a.images, a.grades, cfg3, ckpt_dir=tmp_path / "ck",
+                              progress=False))
+    for v, h in runs:
+        np.testing.assert_allclose(h["loss"], h_straight["loss"], rtol=1e-5)
+        for x, y in zip(np.concatenate([np.ravel(t) for t in _leaves(v)]),
+                        np.concatenate([np.ravel(t) for t in _leaves(v_straight)]), strict=True):
+            assert abs(x - y) <= 1e-5 + 1e-4 * abs(y)
     # a kill between writing state.msgpack and progress.json leaves them one epoch apart: refused
     prog = json.loads((tmp_path / "ck" / "progress.json").read_text())
     (tmp_path / "ck" / "progress.json").write_text(json.dumps({**prog, "epoch": 2, "step": 1}))
