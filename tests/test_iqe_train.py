@@ -282,7 +282,7 @@ def test_eval_iqe_with_early_stopping_records_curves(tmp_path, capsys):
             assert t["metric"] == metric and 1 <= t["best_epoch"] <= t["epochs_run"] <= 6
             assert len(t["val_metric"]) == len(t["loss"]) == t["epochs_run"]
             assert t["best_val_metric"] == t["val_metric"][t["best_epoch"] - 1]
-            assert (t["n_train"], t["n_val"]) == (12, 4)
+            assert (t["n_train"], t["n_val"]) == (10, 5)  # 15 per fold, 1 per grade held out
     png = out / "val_curves.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
     assert "validation curves:" in capsys.readouterr().out
