@@ -120,13 +120,13 @@ def test_linear_lr_scaling():
     assert float(train.learning_rate(cfg, 10)(10)) == pytest.approx(2e-3)  # the peak
 
 
-def _reference_stop(values, patience, maximise=True):
+def _reference_stop(values, patience, maximise=True, min_epochs=0):
     """Independent rule for min_delta = 0: best = first arg-best of the prefix; stop at the first
-    epoch e (1-based) with e − best_epoch ≥ patience."""
+    epoch e (1-based) with e − best_epoch ≥ patience and e ≥ min_epochs."""
     v = np.asarray(values) * (1 if maximise else -1)
     for e in range(1, len(v) + 1):
         best = int(np.argmax(v[:e])) + 1
-        if patience and e - best >= patience:
+        if patience and e - best >= patience and e >= min_epochs:
             return e, best
     return len(v), int(np.argmax(v)) + 1
 
@@ -148,6 +148,10 @@ def test_early_stop_rule_on_controlled_sequences():
     assert _run_rule(seq, dataclasses.replace(cfg, patience=0)) == (8, 5)  # never stops
     loss_cfg = dataclasses.replace(cfg, monitor="loss")
     assert _run_rule([1.0, 0.8, 0.9, 0.7, 0.75, 0.71], loss_cfg) == (6, 4)
+    # min_epochs: the stop due at epoch 4 waits; epoch 5 improves, so it stops at 7
+    assert _run_rule(seq, dataclasses.replace(cfg, min_epochs=5)) == (7, 5)
+    assert _run_rule([0.2, 0.2, 0.2, 0.2, 0.2, 0.2], dataclasses.replace(cfg, min_epochs=5)) == \
+        (5, 1)
     # min_delta: 0.5 → 0.52 is not enough
     assert _run_rule([0.5, 0.52, 0.53, 0.6], dataclasses.replace(cfg, min_delta=0.05)) == (3, 1)
     rng = np.random.default_rng(0)
@@ -155,8 +159,11 @@ def test_early_stop_rule_on_controlled_sequences():
         values = np.round(rng.uniform(size=rng.integers(1, 15)), 1)  # ties are common
         patience = int(rng.integers(0, 5))
         maximise = bool(rng.integers(0, 2))
-        c = dataclasses.replace(cfg, patience=patience, monitor="metric" if maximise else "loss")
-        assert _run_rule(list(values), c) == _reference_stop(values, patience, maximise)
+        min_epochs = int(rng.integers(0, 8))
+        c = dataclasses.replace(cfg, patience=patience, monitor="metric" if maximise else "loss",
+                                min_epochs=min_epochs)
+        assert _run_rule(list(values), c) == _reference_stop(values, patience, maximise,
+                                                             min_epochs)
     with pytest.raises(ValueError, match="unknown monitor"):
         train.early_stop_update(train.EarlyStop(), 1.0, 1, dataclasses.replace(cfg, monitor="acc"))
 
@@ -221,6 +228,7 @@ def test_fingerprint_refuses_other_early_stopping_settings(tmp_path):
                         (dict(val_fraction=0.5), "val_fraction 0.25 != 0.5"),
                         (dict(monitor="loss"), "monitor 'metric' != 'loss'"),
                         (dict(schedule="cosine"), "schedule 'plateau' != 'cosine'"),
+                        (dict(min_epochs=4), "min_epochs 0 != 4"),
                         (dict(lr_base_batch=16), "lr_base_batch 0 != 16")):
         with pytest.raises(train.CheckpointMismatch, match=msg):
             train.fit(m, images, grades, dataclasses.replace(cfg, epochs=2, **change),

@@ -39,6 +39,7 @@ def _model_args(p) -> None:
     g.add_argument("--monitor", choices=["metric", "loss"], default=None,
                    help="early-stopping value: metric (accuracy | Dice; default) or val loss")
     g.add_argument("--min-delta", type=float, default=None, help="smallest improvement (0)")
+    g.add_argument("--min-epochs", type=int, default=None, help="never stop before (0)")
     g.add_argument("--schedule", choices=["plateau", "cosine"], default=None,
                    help="plateau (the recipe) or linear warm-up + cosine decay over --epochs")
     g.add_argument("--warmup-epochs", type=int, default=None, help="cosine warm-up epochs (0)")
@@ -101,8 +102,8 @@ def _overrides(args, kind: str) -> dict:
 
 def _train_overrides(args) -> dict:
     d = dict(epochs=args.epochs, batch_size=args.batch_size, seed=args.seed)
-    for name in ("lr", "val_fraction", "patience", "monitor", "min_delta", "schedule",
-                 "warmup_epochs"):
+    for name in ("lr", "val_fraction", "patience", "monitor", "min_delta", "min_epochs",
+                 "schedule", "warmup_epochs"):
         if getattr(args, name) is not None:
             d[name] = getattr(args, name)
     if args.lr_scale == "linear":

@@ -183,9 +183,10 @@ def training_summary(history: dict) -> dict:
 
 
 def plot_curves(res, path) -> Path:
-    """Write a PNG of the per-epoch curves of every configuration and fold (one panel per
-    configuration: validation metric, or the training loss where there was no validation; the
-    best epoch marked), from :func:`run_cv`'s result or a ``folds.json`` path."""
+    """Write a PNG of the per-epoch curves of every configuration (a column each) and fold (a
+    line each): validation metric (top) and validation loss (bottom), the best epoch marked; the
+    training loss alone where there was no validation. ``res``: :func:`run_cv`'s result or a
+    ``folds.json`` path."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -194,24 +195,30 @@ def plot_curves(res, path) -> Path:
     if not isinstance(res, dict):
         res = json.loads(Path(res).read_text())
     runs = {n: t for n, t in res.get("training", {}).items() if t}
-    fig, axes = plt.subplots(1, max(1, len(runs)), figsize=(4 * max(1, len(runs)), 3.2),
+    val = any("val_metric" in t[0] for t in runs.values())
+    rows = (("val_metric", "validation {metric}"), ("val_loss", "validation loss")) if val else (
+        ("loss", "training loss"),)
+    ncol = max(1, len(runs))
+    fig, axes = plt.subplots(len(rows), ncol, figsize=(3.6 * ncol, 2.8 * len(rows)),
                              squeeze=False)
-    for ax, (name, folds) in zip(axes[0], runs.items(), strict=False):
-        for f, t in enumerate(folds):
-            y = t.get("val_metric") or t["loss"]
-            line, = ax.plot(np.arange(1, len(y) + 1), y, lw=1, label=f"fold {f + 1}")
-            if "best_epoch" in t:
-                ax.plot(t["best_epoch"], y[t["best_epoch"] - 1], "o", color=line.get_color())
-        ax.set_title(f"{name} ({CV_CONFIGS[name][0]})", fontsize=9)
-        ax.set_xlabel("epoch")
-        ax.set_ylabel(f"validation {folds[0]['metric']}" if "metric" in folds[0] else
-                      "training loss")
-        ax.grid(alpha=0.3)
+    for c, (name, folds) in enumerate(runs.items()):
+        for r, (key, label) in enumerate(rows):
+            ax = axes[r][c]
+            for f, t in enumerate(folds):
+                y = t.get(key) or t["loss"]
+                line, = ax.plot(np.arange(1, len(y) + 1), y, lw=1, label=f"fold {f + 1}")
+                if "best_epoch" in t:
+                    ax.plot(t["best_epoch"], y[t["best_epoch"] - 1], "o", ms=4,
+                            color=line.get_color())
+            ax.set_ylabel(label.format(metric=folds[0].get("metric", "")), fontsize=8)
+            ax.grid(alpha=0.3)
+        axes[0][c].set_title(f"{name} ({CV_CONFIGS[name][0]})", fontsize=9)
+        axes[-1][c].set_xlabel("epoch")
     axes[0][0].legend(fontsize=7)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
+    fig.savefig(path, dpi=80)
     plt.close(fig)
     return path
 

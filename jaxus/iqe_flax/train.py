@@ -21,7 +21,8 @@ Convergence options (all off by default, so the recipe above runs bit-for-bit as
   kept and returned.
 * ``patience``: stop once ``patience`` epochs in a row have not improved the monitored value
   (``monitor``: "metric", higher is better, or "loss", lower is better) by more than
-  ``min_delta``; the best epoch is the first one that reached the best value.
+  ``min_delta``, but not before ``min_epochs`` epochs (a net still at chance in its first epochs
+  is not converged); the best epoch is the first one that reached the best value.
 * ``schedule="cosine"``: linear warm-up from 0 over ``warmup_epochs`` to the peak rate, then
   cosine decay to ``lr_end_factor`` × peak at the last of ``epochs`` (replaces reduce-on-plateau).
 * ``lr_base_batch``: the linear scaling rule (Goyal et al. 2017): the peak rate is
@@ -94,6 +95,7 @@ class TrainConfig:
         ``val_fraction > 0``).
       monitor, min_delta: "metric" (accuracy | Dice, maximised) or "loss" (minimised); the
         improvement that counts.
+      min_epochs: early stopping never stops before this many epochs.
       schedule: "plateau" (the recipe) or "cosine" (warm-up + cosine decay over ``epochs``).
       warmup_epochs, lr_end_factor: the cosine schedule's warm-up and final rate / peak rate.
       lr_base_batch: if > 0, the rate is scaled linearly: ``lr · batch_size / lr_base_batch``.
@@ -115,6 +117,7 @@ class TrainConfig:
     patience: int = 0
     monitor: str = "metric"
     min_delta: float = 0.0
+    min_epochs: int = 0
     schedule: str = "plateau"
     warmup_epochs: int = 0
     lr_end_factor: float = 0.0
@@ -124,7 +127,7 @@ class TrainConfig:
 # fields added after checkpoints were first written: a checkpoint without them was written with
 # these values (so the study's interrupted stages still resume)
 _ADDED_DEFAULTS = {f: getattr(TrainConfig, f) for f in (
-    "val_fraction", "patience", "monitor", "min_delta", "schedule", "warmup_epochs",
+    "val_fraction", "patience", "monitor", "min_delta", "min_epochs", "schedule", "warmup_epochs",
     "lr_end_factor", "lr_base_batch")}
 
 
@@ -256,7 +259,8 @@ def early_stop_update(es: EarlyStop, value: float, epoch: int, cfg: TrainConfig
     """Fold epoch ``epoch``'s (1-based) monitored ``value`` into ``es``.
 
     Improvement: ``value > best + min_delta`` (monitor "metric") or ``value < best − min_delta``
-    ("loss"); the first epoch always improves. Stop when ``patience > 0`` and ``bad ≥ patience``.
+    ("loss"); the first epoch always improves. Stop when ``patience > 0``, ``bad ≥ patience``
+    and ``epoch ≥ min_epochs``.
     Returns ``(es, improved, stop)``.
     """
     if cfg.monitor not in ("metric", "loss"):
@@ -265,7 +269,7 @@ def early_stop_update(es: EarlyStop, value: float, epoch: int, cfg: TrainConfig
     improved = (es.best_epoch == 0 or (math.isnan(es.best) and not math.isnan(value))
                 or sign * (value - es.best) > cfg.min_delta)
     es = EarlyStop(value, epoch, 0) if improved else es._replace(bad=es.bad + 1)
-    return es, improved, cfg.patience > 0 and es.bad >= cfg.patience
+    return es, improved, cfg.patience > 0 and es.bad >= cfg.patience and epoch >= cfg.min_epochs
 
 
 def hard_dice(masks: np.ndarray, prob: np.ndarray, threshold: float = 0.5) -> np.ndarray:
@@ -304,7 +308,7 @@ def make_train_step(model, cfg: TrainConfig, steps_per_epoch: int, segmentation:
     resumes with the same shapes reuse one compiled step.
     """
     key = dataclasses.replace(cfg, seed=0, val_fraction=0.0, patience=0, monitor="metric",
-                              min_delta=0.0)
+                              min_delta=0.0, min_epochs=0)
     if cfg.schedule == "plateau":  # the cosine schedule's length depends on epochs
         key = dataclasses.replace(key, epochs=0)
     return _train_step(model, key, steps_per_epoch, segmentation)
