@@ -145,7 +145,10 @@ def _train(args) -> int:
                              train_config=dataclasses.asdict(tcfg), history=hist,
                              n_images=len(arrays), data=str(args.data),
                              seconds=time.perf_counter() - t0, machine=_machine())
-    print(f"saved {args.kind} to {args.out} (final loss {hist['loss'][-1]:.4f})")
+    val = hist.get("val")
+    kept = (f"; kept epoch {val['best_epoch']} of {val['epochs_run']}, validation {val['metric']} "
+            f"{hist['val_metric'][val['best_epoch'] - 1]:.4f}" if val else "")
+    print(f"saved {args.kind} to {args.out} (final loss {hist['loss'][-1]:.4f}{kept})")
     return 0
 
 

@@ -459,6 +459,8 @@ def fit(model, images: np.ndarray, targets: np.ndarray, cfg: TrainConfig, *,
     validate = cfg.val_fraction > 0
     if cfg.patience > 0 and not validate:
         raise ValueError("early stopping (patience > 0) needs a validation split (val_fraction > 0)")
+    if cfg.monitor not in ("metric", "loss"):
+        raise ValueError(f"unknown monitor {cfg.monitor!r}; use metric|loss")
     if validate:
         tr, va = validation_split(_strata(labels, targets, segmentation), cfg)
         images, targets, labels, val_images, val_targets = (
