@@ -50,11 +50,13 @@ def _leaves(tree):
     return np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree.leaves(tree)])
 
 
-# Recorded with the code at main's HEAD before the convergence options (commit b4b66a3), by
-#   git worktree add /tmp/ref b4b66a3 && PYTHONPATH=/tmp/ref:tests python -c "import \
-#   test_iqe_train as t; [print(k, t._default_fit(k)) for k in ('classifier-ssop', 'unet')]"
-# (jax 0.10.2, CPU). At XLA:CPU optimisation level 0 (JAXUS_TEST_XLA_OPT=fast) they differ by
-# ≤ 2e-7 relative (logit mean: 1.2e-6), inside the tolerances below.
+# Recorded with the code at main's HEAD before the convergence options (commit b4b66a3; jax
+# 0.10.2, flax 0.12.8, CPU), this file's _default_fit run against that commit's jaxus:
+#   mkdir /tmp/ref && git archive b4b66a3 jaxus | tar -x -C /tmp/ref && cd /tmp/ref &&
+#   PYTHONPATH=/tmp/ref:$REPO/tests python -c "import test_iqe_train as t; \
+#   [print(k, t._default_fit(k)) for k in ('classifier-ssop', 'unet')]"
+# At XLA:CPU optimisation level 0 (JAXUS_TEST_XLA_OPT=fast) they differ by ≤ 2e-7 relative
+# (logit mean: 1.2e-6), inside the tolerances below.
 REFERENCE = {
     "classifier-ssop": ([1.6983052492141724, 1.6420084238052368, 1.6135755777359009],
                         0.0018479409627616405, 0.08200705796480179),
