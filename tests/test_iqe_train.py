@@ -298,7 +298,7 @@ def test_eval_iqe_with_early_stopping_records_curves(tmp_path, capsys):
     assert "validation curves:" in capsys.readouterr().out
 
 
-def test_cv_without_validation_records_the_training_loss():
+def test_cv_without_validation_records_the_training_loss(tmp_path):
     images, grades, masks = tiny_data()
     a = Arrays(images, grades, masks, np.array([str(i) for i in range(20)]),
                np.array(["train"] * 20))
@@ -306,3 +306,14 @@ def test_cv_without_validation_records_the_training_loss():
                     train_overrides=dict(FAST, epochs=2), progress=False, log=lambda *_: None)
     assert res["training"]["ssop"] == [{"epochs_run": 2, "loss": res["training"]["ssop"][0]["loss"]}]
     assert len(res["training"]["ssop"][0]["loss"]) == 2
+    png = cv.plot_curves(res, tmp_path / "loss.png")  # training loss only
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(ValueError, match="no training curves"):
+        cv.plot_curves({"folds": {}}, tmp_path / "none.png")
+
+
+def test_a_validation_split_with_no_images_is_refused():
+    images, grades, _ = tiny_data(n_per_class=1)  # one image per grade: nothing to hold out
+    with pytest.raises(ValueError, match="leaves 5 training and 0 validation images of 5"):
+        train.fit(_model("classifier-ssop"), images, grades,
+                  train.TrainConfig(val_fraction=0.1, epochs=1), progress=False)

@@ -195,6 +195,9 @@ def plot_curves(res, path) -> Path:
     if not isinstance(res, dict):
         res = json.loads(Path(res).read_text())
     runs = {n: t for n, t in res.get("training", {}).items() if t}
+    if not runs:
+        raise ValueError("no training curves in this result (folds.json written before "
+                         "eval-iqe recorded them?)")
     val = any("val_metric" in t[0] for t in runs.values())
     rows = (("val_metric", "validation {metric}"), ("val_loss", "validation loss")) if val else (
         ("loss", "training loss"),)

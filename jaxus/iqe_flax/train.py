@@ -463,6 +463,9 @@ def fit(model, images: np.ndarray, targets: np.ndarray, cfg: TrainConfig, *,
         raise ValueError(f"unknown monitor {cfg.monitor!r}; use metric|loss")
     if validate:
         tr, va = validation_split(_strata(labels, targets, segmentation), cfg)
+        if len(va) == 0 or len(tr) == 0:
+            raise ValueError(f"val_fraction {cfg.val_fraction} leaves {len(tr)} training and "
+                             f"{len(va)} validation images of {len(images)}")
         images, targets, labels, val_images, val_targets = (
             images[tr], targets[tr], labels[tr], images[va], targets[va])
     steps = max(1, math.ceil(len(images) / cfg.batch_size))
