@@ -9,9 +9,10 @@ os.environ.setdefault("JAXUS_COMPILE_CACHE", "off")
 # JAXUS_TEST_XLA_OPT=fast compiles the suite's programs at XLA:CPU backend optimisation level 0
 # (set here, before JAX starts its CPU backend, so the CLI and ROS-node subprocesses inherit it):
 # compiles are most of the suite's time and LLVM's passes most of a compile (tests/test_bo.py side
-# by side on the shared 2-core machine: 251 vs 388 CPU-s, 706 vs 1008 s wall). Off by default: at
-# level 0 float32 rounding differs, and test_trace_once::test_bo_run_without_bo_steps (rtol 1e-6 on
-# a quality of 3e-4) then fails by 2.4e-6.
+# by side on the shared 2-core machine: 251 vs 388 CPU-s, 706 vs 1008 s wall). Off by default:
+# level 0 computes float64 transcendental functions less accurately, and
+# test_ei::test_log_ei_equals_log_of_ei[float64] (rtol 1e-8, a property users' programs, compiled
+# at the default level, do have) then fails by 7.7e-8.
 _FAST_XLA = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 if os.environ.get("JAXUS_TEST_XLA_OPT", "default") == "fast" and \
         "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):

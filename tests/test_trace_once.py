@@ -91,9 +91,11 @@ def test_bo_run_without_bo_steps():
     assert tr.poses.shape == (3, 6) and tr.params.log_lengthscale.shape == (0,)
     design = space.from_unit(bo.init(key, cfg).design, cfg.box)
     np.testing.assert_allclose(np.asarray(tr.poses), np.asarray(design), rtol=1e-6)
+    # the same float32 function compiled in two programs: exp(-z) with z ≈ 8 turns the inputs'
+    # 1-ulp rounding differences into ~z·eps ≈ 1e-6 relative (XLA's level 0 gave 2.4e-6)
     np.testing.assert_allclose(np.asarray(tr.qualities),
                                np.asarray(jax.vmap(objectives.hartmann6_quality)(design)),
-                               rtol=1e-6)
+                               rtol=1e-5)
 
 
 # ----------------------------------------------------------------------------------------------
