@@ -138,6 +138,17 @@ def test_bad_input_is_one_line_and_exit_2(estimator, tmp_path, capsys):
         assert code == 2 and message in err, (extra, err)
         assert len(err.strip().splitlines()) == 1 and err.startswith("jaxus scan: ")
     assert not (tmp_path / "x").exists()  # nothing written for refused input
+    # a wrong --out / --resume is refused before the BO compiles (the refusal is the one line:
+    # no "compiled before the first move" line), and the existing log is left as it was
+    held = tmp_path / "held"
+    held.mkdir()
+    (held / "log.jsonl").write_text('{"type": "header"}\n')
+    for out, extra, message in ((held, [], "already holds a run"),
+                                (tmp_path / "none", ["--resume"], "no run log here")):
+        code = main(["scan", "--robot", "sim", "--feedback", "gt", "--out", str(out)] + extra)
+        err = capsys.readouterr().err
+        assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert (held / "log.jsonl").read_text() == '{"type": "header"}\n'
 
 
 def test_sigterm_retracts_logs_and_exits_130(estimator, env, tmp_path, uninterrupted):

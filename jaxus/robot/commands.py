@@ -173,10 +173,12 @@ def _scan(args) -> int:
     from jaxus.robot.images import ImageSourceError
     from jaxus.robot.online import run_scan
     from jaxus.robot.protocol import RobotError
-    from jaxus.robot.runlog import RunLogError
+    from jaxus.robot.runlog import RunLogError, check_start
     from jaxus.robot.safety import SafetyError
 
+    log = Path(args.out) / "log.jsonl"
     try:
+        check_start(log, args.resume)  # a wrong --out/--resume costs no compile
         robot, bo_, scorer, header, compile_s = _build(args)
     except (ValueError, FileNotFoundError, RunLogError) as e:
         print(f"jaxus scan: {e}", file=sys.stderr)
@@ -191,7 +193,6 @@ def _scan(args) -> int:
           + f" (XLA cache: {cache['hits']} hits, {cache['misses']} misses)", file=sys.stderr)
     status = (lambda line: None) if args.quiet else None
     signal.signal(signal.SIGTERM, _terminate)  # `kill PID` retracts the probe like Ctrl-C
-    log = Path(args.out) / "log.jsonl"
     try:
         with robot:
             result = run_scan(robot, bo_, scorer, args.out, seed=args.seed, resume=args.resume,

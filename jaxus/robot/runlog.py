@@ -48,11 +48,20 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def check_start(path, resume: bool) -> None:
+    """Refuse, before anything compiles or moves, a new run over a non-empty log (``resume``
+    false) or a resume where no log is (``resume`` true): :class:`RunLogError`."""
+    path = Path(path)
+    if resume and not path.is_file():
+        raise RunLogError(f"{path}: no run log here (start a run without --resume)")
+    if not resume and path.exists() and path.stat().st_size > 0:
+        raise RunLogError(f"{path} already holds a run: continue it with --resume, or choose another --out")
+
+
 def create(path, header: dict) -> Path:
     """Start a new log at ``path`` with ``header``; refuses to overwrite a non-empty log."""
     path = Path(path)
-    if path.exists() and path.stat().st_size > 0:
-        raise RunLogError(f"{path} already holds a run: continue it with --resume, or choose another --out")
+    check_start(path, resume=False)
     path.parent.mkdir(parents=True, exist_ok=True)
     append(path, {"type": "header", **header})
     _fsync_dir(path.parent)
