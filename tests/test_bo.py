@@ -74,8 +74,10 @@ def test_vmapped_run_equals_single_run(hartmann_traces):
     single = jax.jit(lambda k: bo.run(k, objectives.hartmann6_quality, SMALL))(keys[3])
     # Batched and unbatched float32 kernels round differently, and BO amplifies tiny differences
     # (an argmax over candidates can flip), so compare the design and the first BO steps tightly
-    # (with the kernel seams and the one-scan run, the third BO step already differs by 3e-5).
-    head = SMALL.n_init + 2
+    # (with the kernel seams and the one-scan run, the third BO step already differs by 3e-5, and
+    # on another x86 CPU, where XLA's code for the host's instruction set rounds differently, the
+    # second by 1e-4, 0.13 %). The float64 comparison of two programs is the next test.
+    head = SMALL.n_init + 1
     np.testing.assert_allclose(single.poses[:head], tr.poses[3, :head], rtol=1e-3, atol=1e-5)
 
 

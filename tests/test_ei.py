@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import assert_allclose
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from jaxus import ei
@@ -40,13 +40,20 @@ def test_ei_zero_std_limit(dtype):
 @pytest.mark.parametrize("dtype", DTYPES)
 @settings(max_examples=25, deadline=None)
 @given(st.floats(-3, 3), st.floats(0.01, 3), st.floats(-2, 2))
+@example(mean=-2.0, std=0.34375, best=1.5)  # Z = −10.47: the series regime, always tried
+@example(mean=1.0, std=0.5, best=0.2)
 def test_log_ei_equals_log_of_ei(dtype, mean, std, best):
     with jax.enable_x64(dtype == jnp.float64):
         m, s = jnp.asarray(mean, dtype), jnp.asarray(std, dtype)
         e = ei.expected_improvement(m, s, best)
         if float(e) > 1e-30:
             rtol = 2e-3 if dtype == jnp.float32 else 1e-8
-            assert_allclose(ei.log_expected_improvement(m, s, best), np.log(float(e)), rtol=rtol)
+            # below Z = −10 log-EI switches to its asymptotic series, accurate to 2e-5 in log h
+            # (the tail test below); the direct EI is still accurate there in float64 (EI > 1e-30)
+            z = (mean - best - 0.1) / std
+            atol = 2e-5 if dtype == jnp.float64 and z < -10 else None
+            assert_allclose(ei.log_expected_improvement(m, s, best), np.log(float(e)), rtol=rtol,
+                            atol=atol)
 
 
 def _log_h_reference(z):

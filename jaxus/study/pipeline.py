@@ -117,10 +117,23 @@ def _versions() -> dict:
     return found
 
 
+def _cpu() -> str | None:
+    """The host CPU's model name: XLA compiles CPU code for the host's instruction set, so float32
+    rounding (and a BO trace, which amplifies it) can differ between CPU models."""
+    try:
+        info = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.processor() or None
+    model = next((ln.split(":", 1)[1].strip() for ln in info if ln.startswith("model name")), "?")
+    flags = next((ln.split(":", 1)[1].split() for ln in info if ln.startswith("flags")), [])
+    isa = [f for f in ("avx512f", "avx2", "fma") if f in flags]  # what XLA's CPU code may use
+    return f"{model} [{' '.join(isa)}]"
+
+
 def _machine() -> dict:
     return {"platform": platform.platform(), "python": platform.python_version(),
             "jax": jax.__version__, "devices": [str(d) for d in jax.devices()],
-            "processes": jax.process_count(), "versions": _versions()}
+            "processes": jax.process_count(), "cpu": _cpu(), "versions": _versions()}
 
 
 # ----------------------------------------------------------------------------------------------

@@ -379,7 +379,8 @@ def _environment_lines(machine: dict | None) -> list[str]:
     if not machine:
         return []
     versions = ", ".join(f"{k} {v}" for k, v in (machine.get("versions") or {}).items() if v)
-    return [f"- ran on {machine.get('platform')}, Python {machine.get('python')}, devices "
+    cpu = f" (CPU: {machine['cpu']})" if machine.get("cpu") else ""
+    return [f"- ran on {machine.get('platform')}{cpu}, Python {machine.get('python')}, devices "
             f"{', '.join(machine.get('devices', []))}" + (f"; {versions}" if versions else "")]
 
 
