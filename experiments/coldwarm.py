@@ -26,11 +26,9 @@ MARK = "COLDWARM_JSON "
 # A --cold-warm driver only starts the two measured processes, but the benchmarks' imports create
 # arrays (jaxus.phantom.PHANTOMS), which on a GPU would make the driver preallocate 75 % of the
 # device memory and leave the measured process too little (seen on an H100: the cold compile's
-# autotuner ran out of memory). So the driver runs on the CPU; the measured processes get the
-# caller's platform setting back.
-_CALLER_PLATFORMS = os.environ.get("JAX_PLATFORMS")
+# autotuner ran out of memory). So the driver's own JAX runs on the CPU (a config update, not the
+# environment: the measured processes inherit the caller's platform setting).
 if "--cold-warm" in sys.argv:
-    os.environ["JAX_PLATFORMS"] = "cpu"
     jax.config.update("jax_platforms", "cpu")  # jax may be imported already; no backend is up yet
 
 
@@ -99,14 +97,10 @@ def cold_warm(script: str, argv: list[str], cache_dir: str | None = None) -> dic
     argv = [a for a in argv if a != "--cold-warm"]
     d = cache_dir or tempfile.mkdtemp(prefix="jaxus-xla-")
     out = {"cache_dir": d}
-    env = os.environ.copy()
-    env.pop("JAX_PLATFORMS", None)
-    if _CALLER_PLATFORMS is not None:
-        env["JAX_PLATFORMS"] = _CALLER_PLATFORMS
     for phase in ("cold", "warm"):
         t0 = time.perf_counter()
         p = subprocess.run([sys.executable, script, *argv, "--compile-cache", d],
-                           capture_output=True, text=True, env=env)
+                           capture_output=True, text=True, env=os.environ.copy())
         sys.stdout.write(p.stdout)
         if p.returncode:
             sys.stderr.write(p.stderr[-4000:])

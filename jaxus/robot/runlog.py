@@ -84,8 +84,7 @@ def read(path) -> tuple[dict, list[dict]]:
     corrupt line anywhere else is an error naming the line.
     """
     path = Path(path)
-    if not path.is_file():
-        raise RunLogError(f"{path}: no run log here (start a run without --resume)")
+    check_start(path, resume=True)
     data = path.read_bytes()
     lines = data.split(b"\n")
     complete, tail = lines[:-1], lines[-1]  # `tail` is b"" when the file ends with a newline

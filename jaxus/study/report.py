@@ -216,10 +216,11 @@ def more_or_fewer(pct: float | None) -> str:
 def _headline(summary: dict) -> str:
     lines = []
     for fb, e in summary["feedbacks"].items():
-        s = f"- {fb}: DK has {more_or_fewer(e['pct_more_hqr_dk_vs_rbf'])} HQR samples than RBF " \
-            f"({e['hqr_samples_dk_mean']:.1f} vs {e['hqr_samples_rbf_mean']:.1f} per run)"
         if e["hqr_samples_dk_mean"] == 0 and e["hqr_samples_rbf_mean"] == 0:
             s = f"- {fb}: neither DK nor RBF has an HQR sample (q > 0.8) in any run"
+        else:
+            s = f"- {fb}: DK has {more_or_fewer(e['pct_more_hqr_dk_vs_rbf'])} HQR samples than " \
+                f"RBF ({e['hqr_samples_dk_mean']:.1f} vs {e['hqr_samples_rbf_mean']:.1f} per run)"
         if "pct_more_hqr_ci95" in e:
             lo, hi = e["pct_more_hqr_ci95"]
             s += f", 95% CI [{lo:.1f}, {hi:.1f}]%"
