@@ -95,6 +95,9 @@ def main(argv=None):
                          "sharding, one device as before); runs are padded to a multiple of N")
     ap.add_argument("--simulator", choices=["mjx", "analytic"], default="mjx",
                     help="analytic: the tests' stand-in for MJX (plumbing checks on a CPU)")
+    ap.add_argument("--no-exported", action="store_true",
+                    help="with the cache on, still trace the program (no jax.export artifact: "
+                         "the XLA cache alone)")
     ap.add_argument("--out")
     add_cache_args(ap)
     args = ap.parse_args(argv)
@@ -118,11 +121,26 @@ def main(argv=None):
         mesh = sharding.run_mesh(n_dev)
         study = sharding.shard_runs(study, mesh, IN_AXES, out_axis=2)
         (keys, phantoms, variables, dk_params), _ = sharding.prepare(study_args, IN_AXES, mesh)
+    how = "off"
+    if cache_dir is not None and not args.no_exported:
+        # as `jaxus study` does: a warm start loads the exported program instead of tracing it
+        # (the key names every static setting of `build`; the weights are arguments)
+        from jaxus import compile_cache
+
+        key = (f"bench-closed-loop:{args.preset}:{args.kernel}:{args.steps}:{args.settle}:"
+               f"{info['iqe_dtype']}:{args.simulator}:{args.devices}")
+        t_exp = time.perf_counter()
+        study, how = compile_cache.exported(study, (keys, phantoms, variables, dk_params), key)
+        t_exp = time.perf_counter() - t_exp
     compiled, ct = timed_compile(study, keys, phantoms, variables, dk_params)
+    if how != "off":  # a miss traces inside jax.export; a hit deserialises: both count as tracing
+        ct["trace_s"] = round(ct["trace_s"] + t_exp, 2)
+        ct["total_s"] = round(ct["total_s"] + t_exp, 2)
+    ct["exported_program"] = how
     print(f"compile {ct['total_s']:.1f} s (trace {ct['trace_s']:.1f}, lower {ct['lower_s']:.1f}, "
           f"XLA {ct['compile_s']:.1f}; StableHLO {ct['stablehlo_chars'] / 1e6:.2f} M chars; "
-          f"persistent cache {cache_dir}: {ct['cache_hits']} hits, {ct['cache_misses']} misses)",
-          flush=True)
+          f"persistent cache {cache_dir}: {ct['cache_hits']} hits, {ct['cache_misses']} misses; "
+          f"exported program: {how})", flush=True)
     times, tr = [], None
     for _ in range(args.repeats):
         t2 = time.perf_counter()
@@ -135,7 +153,8 @@ def main(argv=None):
            "simulator": args.simulator,
            "dtype": info["iqe_dtype"], "settle": args.settle,
            "compile_s": ct["total_s"], "compile": ct, "cache_dir": cache_dir, "run_s": times,
-           "finite": None if tr is None else bool(jnp.all(jnp.isfinite(tr.qualities)))}
+           "finite": None if tr is None else bool(jnp.all(jnp.isfinite(tr.qualities))),
+           "peak_bytes": (jax.devices()[0].memory_stats() or {}).get("peak_bytes_in_use")}
     emit(res)
     if args.out:
         with open(args.out, "w") as f:

@@ -196,6 +196,23 @@ def test_overrides_parse_validate_and_rehash():
             study_config.preset("paper", **study_config.parse_overrides([bad]))
 
 
+def test_iqe_training_configs_layer_recipe_shared_and_per_network_settings():
+    paper = study_config.preset("paper")
+    cls = pipeline.iqe_train_config(paper, "classifier-ssop")
+    unet = pipeline.iqe_train_config(paper, "unet")
+    # the paper preset: early stopping on a validation split, the classifier at batch 64 with the
+    # linearly scaled USQNet rate, the U-Net at the shared batch 16 with its own recipe (Adam)
+    assert (cls.batch_size, cls.lr_base_batch, cls.optimizer, cls.lr) == (64, 16, "sgd", 5e-3)
+    assert (unet.batch_size, unet.optimizer, unet.loss) == (16, "adam", "djb")
+    for t in (cls, unet):
+        assert (t.epochs, t.val_fraction, t.patience, t.schedule) == (30, 0.1, 6, "cosine")
+    over = study_config.parse_overrides(
+        ["iqe_epochs=100", "iqe_batch=8", 'unet_train={"val_fraction": 0, "patience": 0}'], paper)
+    unet = pipeline.iqe_train_config(study_config.preset("paper", **over), "unet")
+    assert (unet.epochs, unet.batch_size, unet.val_fraction, unet.patience) == (100, 8, 0.0, 0)
+    assert unet.min_epochs == 8  # merged into the preset's entries, not replacing them
+
+
 def test_cli_refuses_a_bad_override_before_any_work(tmp_path, capsys):
     from jaxus.cli import main
 

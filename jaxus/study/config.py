@@ -145,8 +145,24 @@ PRESETS: dict[str, StudyConfig] = {
     # GPU, the paper's sizes: 224 px, 2290 images, RN50 + SSoP and a U-Net, 5 runs per cell.
     # bfloat16 compute (float32 parameters and scores): ~1.7x faster training and in-loop
     # inference on an H100; the 10-fold CV at bfloat16 gave the Tables I/II in docs/iqe.md.
-    "paper": StudyConfig(preset="paper", classifier=(("dtype", "bfloat16"),),
-                         unet=(("dtype", "bfloat16"),)),
+    # IQE training to convergence within a device session instead of USQNet's fixed 100 epochs
+    # (~13 min per model on an H100; 10 fixed epochs left the classifier never predicting grade 5):
+    # a 10 % stratified validation split of the training part, early stopping on its accuracy |
+    # Dice (patience 6) with the best epoch's weights, warm-up + cosine decay over at most 30
+    # epochs; the classifier at batch 64 with the linearly scaled rate (SGD 5e-3 x 64/16), as in
+    # experiments/gpu_iqe_converge.sh (docs/iqe.md). USQNet's fixed recipe instead: --set
+    # iqe_epochs=100 and both *_train with {"val_fraction": 0, "patience": 0, "min_epochs": 0,
+    # "schedule": "plateau", "warmup_epochs": 0} (the classifier's also "batch_size": 16,
+    # "lr_base_batch": 0).
+    "paper": StudyConfig(
+        preset="paper", classifier=(("dtype", "bfloat16"),), unet=(("dtype", "bfloat16"),),
+        iqe_epochs=30,
+        classifier_train=(("batch_size", 64), ("lr_base_batch", 16), ("val_fraction", 0.1),
+                          ("patience", 6), ("min_epochs", 10), ("schedule", "cosine"),
+                          ("warmup_epochs", 2)),
+        unet_train=(("val_fraction", 0.1), ("patience", 6), ("min_epochs", 8),
+                    ("schedule", "cosine"), ("warmup_epochs", 1)),
+    ),
 }
 # GPU: every method of the baselines study beside the paper's two, at the paper's sizes, 100 runs
 # per cell (the bootstrap CIs need them); the paper preset's stages are shared (same hashes).

@@ -202,6 +202,18 @@ def _iqe_overrides(config: StudyConfig, kind: str) -> dict:
     return {**over, "input": inp}
 
 
+def iqe_train_config(config: StudyConfig, kind: str):
+    """The ``TrainConfig`` of the study's ``kind`` estimator ("classifier-ssop" | "unet"): the
+    recipe's defaults, then ``iqe_epochs``/``iqe_batch``, then the per-network overrides
+    (``classifier_train`` | ``unet_train``, which win: the paper preset's classifier trains at
+    batch 64 beside the U-Net's 16)."""
+    from jaxus.iqe_flax import train
+
+    over = {"epochs": config.iqe_epochs, "batch_size": config.iqe_batch, "seed": config.seed,
+            **dict(config.unet_train if kind == "unet" else config.classifier_train)}
+    return train.default_train_config("unet" if kind == "unet" else kind, **over)
+
+
 def stage_iqe(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None:
     """Train the q_c classifier (RN+SSoP) and the q_s U-Net on the dataset's train split."""
     from jaxus.iqe_flax import estimator, train
@@ -211,14 +223,11 @@ def stage_iqe(config: StudyConfig, d: Path, inputs: dict, log: Callable) -> None
         arrays = arrays.subset(np.flatnonzero(arrays.split == "train"))
     for name, kind in (("qc", "classifier-ssop"), ("qs", "unet")):
         over = _iqe_overrides(config, kind)
-        tover = dict(epochs=config.iqe_epochs, batch_size=config.iqe_batch, seed=config.seed,
-                     **dict(config.unet_train if kind == "unet" else config.classifier_train))
+        tcfg = iqe_train_config(config, kind)
         if kind == "unet":
             over["area_ref"] = train.reference_area(arrays.masks)
-            tcfg = train.default_train_config("unet", **tover)
             targets = arrays.masks
         else:
-            tcfg = train.default_train_config(kind, **tover)
             targets = arrays.grades
         cfg = estimator.default_config(kind, **over)
         model = estimator.build_model(kind, cfg)

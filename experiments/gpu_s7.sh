@@ -1,0 +1,73 @@
+#!/usr/bin/env bash
+# Session 7's one GPU job (issues 12, 14, 15), most decisive first; every part writes under OUT as
+# it finishes, so a job cut by the device budget keeps what ran.
+#   A (the GPU alone, timed):
+#     1. 10 000 GP-EI runs x 50 steps (bench_botorch.py --parts jaxus --sizes 10000), cold compile
+#        apart from the run, with the quality reached;
+#     2. the paper-size closed loop (224 px, RN50+SSoP + U-Net w64 in bf16, DK) at 10 002 runs
+#        (2 feedbacks x 3 phantoms x 1667), its peak device memory; if it does not fit (one U-Net
+#        activation of 10 002 images of 224² x 64 channels in bf16 is 64 GB), 3 000, then 2 004;
+#   B and C side by side (both train on the GPU; their wall times are shared-GPU times):
+#     B. the paper study on the current world with the paper preset's converged IQE training
+#        (--runs 100), then the 600-pose phi_D ablation on its cached stages;
+#     C. Tables I/II to convergence, 3 folds (experiments/gpu_iqe_converge.sh);
+#   D (the GPU alone again): the paper-size closed loop (60 DK runs) cold then warm (exported
+#      program + XLA cache), and cold with XLA's GPU autotuner off (--xla_gpu_autotune_level=0).
+# Usage (repository root, device machine, after the install line of tools/device-wheels.sh):
+#   bash experiments/device_job.sh start 'bash experiments/gpu_s7.sh /tmp/job/out' wait 560
+set -u
+out=${1:?output dir}
+mkdir -p "$out"/{A,B,C,D}
+export PYTHONPATH=${PYTHONPATH:-/tmp/site:$PWD} PYTHONUNBUFFERED=1
+E=experiments
+quiet() { tr '\r' '\n' | grep --line-buffered -v '/s\]$\|s/[a-z]*\]$\|warp'; }
+t0=$(date +%s)
+stamp() { echo "[$(( $(date +%s) - t0 )) s] $*" | tee -a "$out/timeline.txt"; }
+{ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv; lscpu | grep -E "Model name|^CPU\(s\)"
+  python -c "import jax, flax; print('jax', jax.__version__, 'flax', flax.__version__, jax.devices())"; } > "$out/machine.txt" 2>&1
+
+stamp "A1 start"
+timeout 300 python $E/bench_botorch.py --parts jaxus --steps 50 --sizes 10000 --repeats 2 \
+  --out "$out/A/jaxus_10000.json" 2>&1 | quiet | tail -30 > "$out/A/jaxus_10000.log"
+stamp "A1 rc=${PIPESTATUS[0]}"
+for r in 1667 500 334; do
+  timeout 420 python $E/bench_closed_loop.py --runs $r --kernel deep --repeats 1 --no-compile-cache \
+    --out "$out/A/closed_loop_$((6 * r)).json" 2>&1 | quiet | tail -30 > "$out/A/closed_loop_$((6 * r)).log"
+  rc=${PIPESTATUS[0]}
+  stamp "A2 runs=$((6 * r)) rc=$rc"
+  [ "$rc" = 0 ] && break
+done
+
+stamp "B/C start"
+( export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 XLA_PYTHON_CLIENT_PREALLOCATE=false
+  bash $E/gpu_iqe_converge.sh "$out/C" 3 1080 > "$out/C/run.log" 2>&1
+  stamp "C done" ) &
+conv=$!
+( export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 XLA_PYTHON_CLIENT_PREALLOCATE=false STUDY_DIR=/tmp/study
+  study=/tmp/study
+  run() { local name=$1; shift; mkdir -p "$out/B/$name"; local s=$SECONDS
+    set -f
+    python -m jaxus.cli study --out $study --no-png "$@" 2>&1 | quiet > "$out/B/$name/study.log"
+    local rc=${PIPESTATUS[0]}; set +f
+    echo "rc=$rc wall $(( SECONDS - s )) s" >> "$out/B/$name/study.log"
+    cp $study/*.json $study/*.md $study/*.csv $study/*.png "$out/B/$name/" 2>/dev/null
+    local bo; bo=$(python -c "import json; print(json.load(open('$study/stages.json'))['bo']['dir'])" 2>/dev/null) \
+      && cp "$bo/timing.json" "$bo/traces.npz" "$out/B/$name/"
+    stamp "B $name rc=$rc"; return "$rc"; }
+  run paper --preset paper --runs 100 && {
+    cp $study/dk-*/curves.npz "$out/B/" 2>/dev/null
+    for q in qc qs; do cp $study/iqe-*/$q/meta.json "$out/B/iqe_${q}_meta.json" 2>/dev/null; done
+    run abl_dk600 --preset paper --runs 100 --methods deep --set dk_per_phantom=300; } ) &
+study=$!
+wait $study; wait $conv
+
+stamp "D start"
+timeout 300 python $E/bench_closed_loop.py --runs 10 --kernel deep --repeats 2 --cold-warm \
+  --out "$out/D/closed_loop_coldwarm.json" 2>&1 | quiet | tail -20 > "$out/D/coldwarm.log"
+stamp "D1 rc=${PIPESTATUS[0]}"
+XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=0" timeout 200 python $E/bench_closed_loop.py \
+  --runs 10 --kernel deep --repeats 2 --no-compile-cache --out "$out/D/closed_loop_autotune0.json" \
+  2>&1 | quiet | tail -20 > "$out/D/autotune0.log"
+stamp "D2 rc=${PIPESTATUS[0]}"
+ls -la /tmp/study/*/ > "$out/tree.txt" 2>&1
+stamp "all done"
