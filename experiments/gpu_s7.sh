@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Session 7's one GPU job (issues 12, 14, 15), most decisive first; every part writes under OUT as
 # it finishes, so a job cut by the device budget keeps what ran.
-#   A (the GPU alone, timed):
+#   A (the GPU alone, timed; A2 runs after B and C):
 #     1. 10 000 GP-EI runs x 50 steps (bench_botorch.py --parts jaxus --sizes 10000), cold compile
 #        apart from the run, with the quality reached;
 #     2. the paper-size closed loop (224 px, RN50+SSoP + U-Net w64 in bf16, DK) at 10 002 runs
@@ -27,16 +27,9 @@ stamp() { echo "[$(( $(date +%s) - t0 )) s] $*" | tee -a "$out/timeline.txt"; }
   python -c "import jax, flax; print('jax', jax.__version__, 'flax', flax.__version__, jax.devices())"; } > "$out/machine.txt" 2>&1
 
 stamp "A1 start"
-timeout 300 python $E/bench_botorch.py --parts jaxus --steps 50 --sizes 10000 --repeats 2 \
+timeout 300 python $E/bench_botorch.py --parts jaxus --steps 50 --sizes 10000 --repeats 1 \
   --out "$out/A/jaxus_10000.json" 2>&1 | quiet | tail -30 > "$out/A/jaxus_10000.log"
 stamp "A1 rc=${PIPESTATUS[0]}"
-for r in 1667 500 334; do
-  timeout 420 python $E/bench_closed_loop.py --runs $r --kernel deep --repeats 1 --no-compile-cache \
-    --out "$out/A/closed_loop_$((6 * r)).json" 2>&1 | quiet | tail -30 > "$out/A/closed_loop_$((6 * r)).log"
-  rc=${PIPESTATUS[0]}
-  stamp "A2 runs=$((6 * r)) rc=$rc"
-  [ "$rc" = 0 ] && break
-done
 
 stamp "B/C start"
 ( export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 XLA_PYTHON_CLIENT_PREALLOCATE=false
@@ -60,6 +53,15 @@ conv=$!
     run abl_dk600 --preset paper --runs 100 --methods deep --set dk_per_phantom=300; } ) &
 study=$!
 wait $study; wait $conv
+
+stamp "A2 start"
+for r in 1667 500 334; do
+  timeout 420 python $E/bench_closed_loop.py --runs $r --kernel deep --repeats 1 --no-compile-cache \
+    --out "$out/A/closed_loop_$((6 * r)).json" 2>&1 | quiet | tail -30 > "$out/A/closed_loop_$((6 * r)).log"
+  rc=${PIPESTATUS[0]}
+  stamp "A2 runs=$((6 * r)) rc=$rc"
+  [ "$rc" = 0 ] && break
+done
 
 stamp "D start"
 timeout 300 python $E/bench_closed_loop.py --runs 10 --kernel deep --repeats 2 --cold-warm \
