@@ -9,7 +9,8 @@
 # validation metric (accuracy | Dice; patience 6, not before epoch 10 / 8) and the best epoch's
 # weights restored. Then the two results are merged into one folds.json + tables + val_curves.png.
 # Usage on the device machine (after installing the wheel into /tmp/site, as gpu_iqe_cv.sh):
-#   bash experiments/gpu_iqe_converge.sh "$OUT" [FOLDS=3] [BUDGET_S=1080]   (IQE_CLS_BATCH=32: other batch)
+#   bash experiments/gpu_iqe_converge.sh "$OUT" [FOLDS=3] [BUDGET_S=1080]   (IQE_CLS_BATCH=32: other batch;
+#   IQE_EPOCHS, IQE_PATIENCE, IQE_CLS_MIN_EPOCHS, IQE_UNET_MIN_EPOCHS: 30, 6, 10, 8 by default)
 # A CPU smoke of the same path at a tiny size (what experiments/results/cpu2_iqe_converge_smoke/
 # holds): IQE_DATA=ds32.npz IQE_DTYPE=float32 PYTHON=.venv/bin/python IQE_MODEL_ARGS="--size 32
 #   --stages 1,1 --width 8 --unet-width 8 --unet-depth 2" bash experiments/gpu_iqe_converge.sh OUT
@@ -41,15 +42,16 @@ if [[ -z "${IQE_DATA:-}" ]]; then
 fi
 echo "simulate: $(( $(date +%s) - t0 )) s" | tee -a "$log"
 common=(--data "$data" --folds "$folds" --dtype "${IQE_DTYPE:-bfloat16}" --val-fraction 0.1
-        --monitor metric --schedule cosine --epochs 30 --patience 6 --no-progress "${model_args[@]}")
+        --monitor metric --schedule cosine --epochs "${IQE_EPOCHS:-30}" --patience "${IQE_PATIENCE:-6}"
+        --no-progress "${model_args[@]}")
 timeout 560 $py -m jaxus.cli eval-iqe "${common[@]}" --out "$out/classifiers" \
-  --configs ssop,bilinear --batch-size "${IQE_CLS_BATCH:-64}" --lr-scale linear --warmup-epochs 2 --min-epochs 10 \
+  --configs ssop,bilinear --batch-size "${IQE_CLS_BATCH:-64}" --lr-scale linear --warmup-epochs 2 --min-epochs "${IQE_CLS_MIN_EPOCHS:-10}" \
   2>&1 | grep -v warp | tee -a "$log"
 echo "classifiers done: $(( $(date +%s) - t0 )) s" | tee -a "$log"
 left=$(( budget - ($(date +%s) - t0) ))
 (( left < 120 )) && left=120
 timeout "$left" $py -m jaxus.cli eval-iqe "${common[@]}" --out "$out/unets" \
-  --configs djb,dc --batch-size 16 --warmup-epochs 1 --min-epochs 8 \
+  --configs djb,dc --batch-size 16 --warmup-epochs 1 --min-epochs "${IQE_UNET_MIN_EPOCHS:-8}" \
   2>&1 | grep -v warp | tee -a "$log"
 echo "unets done: $(( $(date +%s) - t0 )) s" | tee -a "$log"
 $py - "$out" <<'EOF' 2>&1 | tee -a "$log"

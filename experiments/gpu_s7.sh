@@ -1,16 +1,17 @@
 #!/usr/bin/env bash
 # Session 7's one GPU job (issues 12, 14, 15), most decisive first; every part writes under OUT as
 # it finishes, so a job cut by the device budget keeps what ran.
-#   A (the GPU alone, timed; A2 runs after B and C):
+#   A (A1 beside B and C on the shared GPU, A2 after them, alone):
 #     1. 10 000 GP-EI runs x 50 steps (bench_botorch.py --parts jaxus --sizes 10000), cold compile
 #        apart from the run, with the quality reached;
 #     2. the paper-size closed loop (224 px, RN50+SSoP + U-Net w64 in bf16, DK) at 10 002 runs
 #        (2 feedbacks x 3 phantoms x 1667), its peak device memory; if it does not fit (one U-Net
 #        activation of 10 002 images of 224² x 64 channels in bf16 is 64 GB), 3 000, then 2 004;
-#   B and C side by side (both train on the GPU; their wall times are shared-GPU times):
+#   B and C side by side with A1 (all three on the GPU at once: their times are shared-GPU times):
 #     B. the paper study on the current world with the paper preset's converged IQE training
 #        (--runs 100), then the 600-pose phi_D ablation on its cached stages;
-#     C. Tables I/II to convergence, 3 folds (experiments/gpu_iqe_converge.sh);
+#     C. Tables I/II to convergence, 3 folds (experiments/gpu_iqe_converge.sh; at most 20 epochs,
+#        patience 5: the device budget left after failed starts);
 #   D (the GPU alone again): the paper-size closed loop (60 DK runs) cold then warm (exported
 #      program + XLA cache), and cold with XLA's GPU autotuner off (--xla_gpu_autotune_level=0).
 # Usage (repository root, device machine, after the install line of tools/device-wheels.sh):
@@ -26,14 +27,16 @@ stamp() { echo "[$(( $(date +%s) - t0 )) s] $*" | tee -a "$out/timeline.txt"; }
 { nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv; lscpu | grep -E "Model name|^CPU\(s\)"
   python -c "import jax, flax; print('jax', jax.__version__, 'flax', flax.__version__, jax.devices())"; } > "$out/machine.txt" 2>&1
 
-stamp "A1 start"
-timeout 300 python $E/bench_botorch.py --parts jaxus --steps 50 --sizes 10000 --repeats 1 \
-  --out "$out/A/jaxus_10000.json" 2>&1 | quiet | tail -30 > "$out/A/jaxus_10000.log"
-stamp "A1 rc=${PIPESTATUS[0]}"
-
-stamp "B/C start"
+stamp "A1/B/C start"
+( export XLA_PYTHON_CLIENT_PREALLOCATE=false
+  stamp "A1 start"
+  timeout 300 python $E/bench_botorch.py --parts jaxus --steps 50 --sizes 10000 --repeats 1 \
+    --out "$out/A/jaxus_10000.json" 2>&1 | quiet | tail -30 > "$out/A/jaxus_10000.log"
+  stamp "A1 rc=${PIPESTATUS[0]}" ) &
+gpei=$!
 ( export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 XLA_PYTHON_CLIENT_PREALLOCATE=false
-  bash $E/gpu_iqe_converge.sh "$out/C" 3 1080 > "$out/C/run.log" 2>&1
+  IQE_EPOCHS=20 IQE_PATIENCE=5 IQE_CLS_MIN_EPOCHS=8 IQE_UNET_MIN_EPOCHS=6 \
+    bash $E/gpu_iqe_converge.sh "$out/C" 3 780 > "$out/C/run.log" 2>&1
   stamp "C done" ) &
 conv=$!
 ( export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 XLA_PYTHON_CLIENT_PREALLOCATE=false STUDY_DIR=/tmp/study
@@ -52,7 +55,7 @@ conv=$!
     for q in qc qs; do cp $study/iqe-*/$q/meta.json "$out/B/iqe_${q}_meta.json" 2>/dev/null; done
     run abl_dk600 --preset paper --runs 100 --methods deep --set dk_per_phantom=300; } ) &
 study=$!
-wait $study; wait $conv
+wait $gpei; wait $study; wait $conv
 
 stamp "A2 start"
 for r in 1667 500 334; do

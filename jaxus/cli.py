@@ -203,6 +203,10 @@ def _add_study(sub) -> None:
     p.add_argument("--devices", type=int, default=None, metavar="N",
                    help="shard the BO runs over the first N devices (default: all devices JAX "
                         "sees; a count > 1 joins the BO stage's hash: float32 rounding differs)")
+    p.add_argument("--compile-threads", type=int, default=None, metavar="N",
+                   help="compile the BO stage's programs ahead on N threads (default: the CPU's "
+                        "cores on a CPU, where XLA compiles each on one thread; 1 on a GPU); "
+                        "same executables, same numbers")
     p.add_argument("--distributed", action="store_true",
                    help="one process per host: call jax.distributed.initialize() first (on SLURM, "
                         "Open MPI, Kubernetes the cluster is detected; else give the three "
@@ -254,7 +258,10 @@ def _run_study(args) -> int:
         if not 1 <= args.devices <= len(jax.devices()):
             raise SystemExit(f"jaxus study: --devices {args.devices}: JAX sees "
                              f"{len(jax.devices())} device(s); use 1..{len(jax.devices())}")
-    result = run_study(args.out, config, devices=args.devices)
+    if args.compile_threads is not None and args.compile_threads < 1:
+        raise SystemExit(f"jaxus study: --compile-threads {args.compile_threads}: use 1 or more")
+    result = run_study(args.out, config, devices=args.devices,
+                       compile_threads=args.compile_threads)
     if jax.process_index() != 0:  # process 0 prints the summary
         return 0
     print("\nwall time per stage (s):")

@@ -140,6 +140,12 @@ def test_report_timing_lines_say_cold_or_warm():
     assert lines[2] == "ground-truth re-scan (compile + run): 9.3 s"
     assert timing_lines({"rbf": {**{"compile_s": 1.0, "run_s": 1.0, "runs": 1},
                                  "compile_cache": "miss"}})[0].startswith("bo rbf: cold compile")
+    ahead = timing_lines({"rbf": {"compile_s": 1.0, "run_s": 1.0, "runs": 1},
+                          "compile_ahead": {"threads": 2, "programs": ["rbf", "gt"],
+                                            "compile_wall_s": 3.0, "sum_compile_s": 5.0}})
+    assert ahead == ["bo rbf: compile 1.0 s; 1 runs in 1.0 s",
+                     "compiled ahead on 2 threads: 2 programs (rbf, gt) in 3.0 s of wall time "
+                     "(one after the other: 5.0 s)"]
 
 
 def test_exported_program_loads_without_tracing_and_keys_follow_the_program(cache, monkeypatch):

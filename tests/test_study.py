@@ -149,6 +149,25 @@ def test_feedback_rows_must_match_the_keys(loop):
         study(loop["keys"], loop["phantoms"], loop["variables"], None)  # keys have 2 rows
 
 
+def test_programs_compiled_ahead_on_threads_equal_sequential_compiles(loop):
+    # compile_ahead traces each program in turn and compiles them on worker threads; the
+    # executables must be the sequential compile's (same numbers, bit for bit)
+    mc, ms = loop["models"]
+    args = (loop["keys"], loop["phantoms"], loop["variables"], None)
+
+    def lower(method):
+        study = make_closed_loop(SC, BOC, method, mc, ms, expectation=True, scan_fn=fake_scan)
+        return {"lowered": jax.jit(study).trace(*args).lower()}
+
+    ahead = pipeline.compile_ahead(lower, ["random", "rbf"], workers=2)
+    for method, fut in ahead.items():
+        threaded = fut.result()["compiled"](*args)
+        sequential = lower(method)["lowered"].compile()(*args)
+        jax.tree.map(np.testing.assert_array_equal, threaded, sequential)
+    assert not np.array_equal(ahead["rbf"].result()["compiled"](*args).qualities,
+                              ahead["random"].result()["compiled"](*args).qualities)
+
+
 def test_same_seed_same_results(loop):
     again = loop["fn"](loop["keys"], loop["phantoms"], loop["variables"], None)
     np.testing.assert_array_equal(np.asarray(again.poses), np.asarray(loop["trace"].poses))
@@ -409,8 +428,10 @@ def test_each_method_runs_once_across_studies(tmp_path, monkeypatch):
     calls = []
 
     def fake_run(config, method, models, variables, dk_params, phantoms, keys, gt_fn, log,
-                 cache_key=""):
+                 cache_key="", program=None):
         calls.append(method)
+        if program is not None:  # compiled ahead (CPU): the program of this very method
+            assert program()["method"] == method
         F, P, R = keys.shape[:3]
         T = config.n_init + config.n_steps
         rng = np.random.default_rng(zlib.crc32(method.encode()))  # distinct data per method
@@ -422,6 +443,12 @@ def test_each_method_runs_once_across_studies(tmp_path, monkeypatch):
         return out, {"compile_s": 1.0, "run_s": 1.0, "runs": F * P * R, "ground_truth_s": 0.5}
 
     monkeypatch.setattr(pipeline, "_run_method", fake_run)
+    lowered = []
+    monkeypatch.setattr(pipeline, "_lower_method",
+                        lambda config, method, *a, **k: lowered.append(method) or {"method": method})
+    monkeypatch.setattr(pipeline, "_compile_lowered", lambda prep: {**prep, "trace_lower_s": 1.0,
+                                                                    "xla_compile_s": 2.0,
+                                                                    "compiled_at": 0.0})
     monkeypatch.setattr(pipeline, "_load_iqes", lambda d: (None, None, {}))
     monkeypatch.setattr(deep_kernel, "load", lambda path: {"w": jnp.zeros(2)})
     inputs = {"iqe": tmp_path / "iqe-a", "dk": tmp_path / "dk-b"}
@@ -432,6 +459,8 @@ def test_each_method_runs_once_across_studies(tmp_path, monkeypatch):
         d.mkdir()
         pipeline.stage_bo(cfg, d, inputs, log=lambda *a: None)
     assert calls == ["rbf", "random", "lhs", "deep"]
+    # compiled ahead only where a study has several methods to run (not the one new cached-aside)
+    assert lowered == (["rbf", "random", "lhs", "deep"] if (os.cpu_count() or 1) > 1 else [])
     z = np.load(d / "traces.npz")
     assert list(z["methods"]) == ["lhs", "rbf", "deep", "random"]
     for i, m in enumerate(z["methods"]):

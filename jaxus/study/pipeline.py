@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.metadata
 import json
+import os
 import platform
 import shutil
 import time
@@ -339,26 +340,20 @@ def method_dir(config: StudyConfig, out: Path, inputs: dict, method: str, n_dev:
     return Path(out) / METHOD_CACHE / f"{method}-{config_hash(d)}"
 
 
+GT = "ground-truth re-scan"  # compile_ahead's name of the ground-truth program
 _TRACE_FIELDS = ("poses", "q", "best_so_far", "gt", "gt_grade", "n_nonfinite", "n_ei_fallbacks",
                  "n_degenerate_fits")
 
 
-def _run_method(config: StudyConfig, method: str, models, variables, dk_params, phantoms, keys,
-                gt_fn, log: Callable, cache_key: str = "", devices=None) -> tuple[dict, dict]:
-    """One method's closed-loop runs (one compiled program) and the ground truth of every pose:
-    ``({field: (F, P, R, ...) array}, timing)``.
-
-    The run axis R is sharded over ``devices`` (``jaxus.sharding.run_mesh``: default every device
-    of every process), padded to a multiple of their number; the padding is cut off here.
-
-    With the persistent cache on, the program is also stored as an exported program under
-    ``cache_key`` (the method directory's name: its hash covers every setting the program closes
-    over), so a later study with the same settings loads it without tracing."""
+def _lower_method(config: StudyConfig, method: str, models, variables, dk_params, phantoms,
+                  keys, cache_key: str = "", devices=None) -> dict:
+    """Trace and lower one method's closed-loop program (see :func:`_run_method`): a dict with
+    ``lowered``, its sharded ``args``, ``how`` (exported program "hit" | "miss" | "off"), the
+    ``mesh``, ``R`` and ``trace_lower_s``."""
     from jaxus import compile_cache, sharding
     from jaxus.study.loop import make_closed_loop
 
     mc, ms = models
-    F, P, R = keys.shape[:3]
     mesh = sharding.run_mesh(devices)
     in_axes = (2, None, None, None)  # keys (F, P, R, 2) split over the devices; the rest whole
     base = sharding.shard_runs(
@@ -368,7 +363,6 @@ def _run_method(config: StudyConfig, method: str, models, variables, dk_params, 
     args, _ = sharding.prepare((keys, phantoms, variables, dk_params), in_axes, mesh)
     if jax.process_count() > 1:
         cache_key = ""  # several processes: no exported-program cache (single-process only)
-    hits = compile_cache.stats()
     t0 = time.perf_counter()
     call, how = (compile_cache.exported(base, args, key=f"study-bo:{cache_key}") if cache_key
                  else (base, "off"))
@@ -379,19 +373,74 @@ def _run_method(config: StudyConfig, method: str, models, variables, dk_params, 
             raise
         how = "off"
         lowered = jax.jit(base).trace(*args).lower()
+    return {"lowered": lowered, "args": args, "how": how, "mesh": mesh, "R": keys.shape[2],
+            "trace_lower_s": time.perf_counter() - t0}
+
+
+def _compile_lowered(prep: dict) -> dict:
+    """``prep`` of :func:`_lower_method` with ``compiled`` and ``xla_compile_s`` added (XLA
+    releases the GIL while it compiles, so this may run on a worker thread)."""
+    t0 = time.perf_counter()
+    compiled = prep["lowered"].compile()
     t1 = time.perf_counter()
-    compiled = lowered.compile()
+    return {**prep, "compiled": compiled, "xla_compile_s": t1 - t0, "compiled_at": t1}
+
+
+def compile_ahead(lower: Callable[[str], dict], names: list[str], workers: int) -> dict:
+    """``{name: future of _compile_lowered(lower(name))}``: each program is traced in turn on
+    this thread (Python holds the GIL) while the ones before it compile on up to ``workers``
+    threads, so on a CPU the BO stage's XLA compiles overlap each other and the tracing. The
+    executables are those of a sequential compile (same HLO, same compiler)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = ThreadPoolExecutor(max_workers=max(1, workers), thread_name_prefix="jaxus-compile")
+    try:
+        return {n: pool.submit(_compile_lowered, lower(n)) for n in names}
+    finally:
+        pool.shutdown(wait=False)  # the futures finish; no new work
+
+
+def _run_method(config: StudyConfig, method: str, models, variables, dk_params, phantoms, keys,
+                gt_fn, log: Callable, cache_key: str = "", devices=None,
+                program: Callable[[], dict] | None = None) -> tuple[dict, dict]:
+    """One method's closed-loop runs (one compiled program) and the ground truth of every pose:
+    ``({field: (F, P, R, ...) array}, timing)``.
+
+    The run axis R is sharded over ``devices`` (``jaxus.sharding.run_mesh``: default every device
+    of every process), padded to a multiple of their number; the padding is cut off here.
+
+    With the persistent cache on, the program is also stored as an exported program under
+    ``cache_key`` (the method directory's name: its hash covers every setting the program closes
+    over), so a later study with the same settings loads it without tracing.
+
+    ``program``: returns the already compiled program (:func:`compile_ahead`'s future's
+    ``result``); default: trace and compile it here."""
+    from jaxus import compile_cache, sharding
+
+    F, P, R = keys.shape[:3]
+    hits = compile_cache.stats()
+    t_wait = time.perf_counter()
+    prep = program() if program is not None else _compile_lowered(_lower_method(
+        config, method, models, variables, dk_params, phantoms, keys, cache_key, devices))
+    wait_s = time.perf_counter() - t_wait
+    args, how, mesh = prep["args"], prep["how"], prep["mesh"]
     t2 = time.perf_counter()
-    tr = jax.block_until_ready(compiled(*args))
+    tr = jax.block_until_ready(prep["compiled"](*args))
     t3 = time.perf_counter()
     tr = sharding.cut_runs(sharding.to_host(tr), 2, R)
     n_dev = mesh.devices.size
-    cache = _cache_outcome(hits, compile_cache.stats())
+    # compiled ahead on threads, the cache counters of overlapping compiles mix: then the
+    # outcome is the stage's so far (a hit means at least one of them hit)
+    cache = _cache_outcome(hits if program is None else {"hits": 0, "misses": 0},
+                           compile_cache.stats())
     exp_words = {"hit": "program loaded, not traced", "miss": "program exported",
                  "off": "not exported"}[how]
-    log(f"bo {method}: compile {t2 - t0:.1f} s (trace+lower {t1 - t0:.1f} s, {exp_words}; XLA "
-        f"{t2 - t1:.1f} s, {_CACHE_WORDS[cache]}), {F * P * R} runs × {config.n_steps} steps "
-        f"in {t3 - t2:.1f} s" + (f" on {n_dev} devices" if n_dev > 1 else ""))
+    compile_s = prep["trace_lower_s"] + prep["xla_compile_s"]
+    ahead = "" if program is None else f"; compiled ahead, waited {wait_s:.1f} s"
+    log(f"bo {method}: compile {compile_s:.1f} s (trace+lower {prep['trace_lower_s']:.1f} s, "
+        f"{exp_words}; XLA {prep['xla_compile_s']:.1f} s, {_CACHE_WORDS[cache]}{ahead}), "
+        f"{F * P * R} runs × {config.n_steps} steps in {t3 - t2:.1f} s"
+        + (f" on {n_dev} devices" if n_dev > 1 else ""))
     poses = np.asarray(tr.poses)  # (F, P, R, T, 6)
     ph_idx = np.broadcast_to(np.arange(P)[None, :, None, None], poses.shape[:-1])
     gq, gg = gt_fn(phantoms, jnp.asarray(ph_idx.reshape(-1), jnp.int32),
@@ -402,19 +451,26 @@ def _run_method(config: StudyConfig, method: str, models, variables, dk_params, 
            "gt_grade": np.asarray(gg).reshape(poses.shape[:-1]),
            "n_nonfinite": np.asarray(tr.n_nonfinite), "n_ei_fallbacks": np.asarray(tr.n_ei_fallbacks),
            "n_degenerate_fits": np.asarray(tr.n_degenerate_fits)}
-    timing = {"compile_s": t2 - t0, "trace_lower_s": t1 - t0, "xla_compile_s": t2 - t1,
-              "compile_cache": cache, "exported_program": how, "run_s": t3 - t2,
-              "runs": F * P * R, "devices": n_dev, "padded_runs": F * P * args[0].shape[2],
-              "ground_truth_s": t4 - t3}
+    timing = {"compile_s": compile_s, "trace_lower_s": prep["trace_lower_s"],
+              "xla_compile_s": prep["xla_compile_s"], "compile_cache": cache,
+              "exported_program": how, "run_s": t3 - t2, "runs": F * P * R, "devices": n_dev,
+              "padded_runs": F * P * args[0].shape[2], "ground_truth_s": t4 - t3}
+    if program is not None:
+        timing["compile_wait_s"] = wait_s
     return out, timing
 
 
-def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=None) -> None:
+def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=None,
+             compile_threads: int | None = None) -> None:
     """All BO runs: one compiled program per method, vmapped over feedbacks × phantoms × runs
     and sharded over ``devices`` (default all; see :func:`_run_method`); each method's runs
     cached in :func:`method_dir` (reused by any study with the same settings). With several
     processes every process runs this stage (the runs are split over all of their devices) and
-    process 0 writes the files."""
+    process 0 writes the files.
+
+    ``compile_threads``: on a CPU (default: as many as it has cores) the methods' programs are
+    traced in turn and compiled on that many threads ahead of their runs (:func:`compile_ahead`);
+    on an accelerator (default 1) each compiles just before it runs."""
     from tqdm import tqdm
 
     from jaxus import bo, deep_kernel
@@ -433,9 +489,40 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=
     gt_fn = make_ground_truth(scan_config(config), chunk=config.gt_chunk)
     results, timing = {}, {}
     writer = jax.process_index() == 0
+    dirs = {m: method_dir(config, d.parent, inputs, m, n_devices(devices)) for m in config.methods}
+    todo = [m for m in config.methods if not (dirs[m] / "DONE").is_file()]
+    dev_kw = {} if devices is None else {"devices": devices}
+
+    def lower(method):
+        return _lower_method(config, method, (mc, ms), variables,
+                             dk_params if method in bo.DEEP_KERNELS else None, phantoms, keys,
+                             cache_key=dirs[method].name, **dev_kw)
+
+    T = config.n_init + config.n_steps
+    n_poses = F * P * R * T  # every method's trace poses, re-scanned for the ground truth
+
+    def lower_or_gt(name):
+        if name != GT:
+            return lower(name)
+        return {"lowered": gt_fn.lower(phantoms, jax.ShapeDtypeStruct((n_poses,), jnp.int32),
+                                       jax.ShapeDtypeStruct((n_poses, 6), jnp.float32)),
+                "trace_lower_s": 0.0}
+
+    if compile_threads is None:  # XLA:CPU compiles on one thread: overlap them on a CPU
+        compile_threads = (os.cpu_count() or 1) if jax.default_backend() == "cpu" else 1
+    t_compile = time.perf_counter()
+    # the ground-truth re-scan's program too, needed right after the first method's run
+    names = [*todo[:1], GT, *todo[1:]] if todo else []
+    ahead = (compile_ahead(lower_or_gt, names, min(compile_threads, len(names)))
+             if compile_threads > 1 and todo else {})
+    if GT in ahead:
+        gt_compiled = ahead.pop(GT)
+
+        def gt_fn(phantoms, index, poses):  # noqa: F811 - the same program, compiled ahead
+            return gt_compiled.result()["compiled"](phantoms, index, poses)
     for method in tqdm(config.methods, desc="bo", unit="method", disable=not writer):
-        md = method_dir(config, d.parent, inputs, method, n_devices(devices))
-        if (md / "DONE").is_file():
+        md = dirs[method]
+        if method not in todo:
             with np.load(md / "trace.npz") as z:
                 results[method] = {k: z[k] for k in _TRACE_FIELDS}
             timing[method] = {**json.loads((md / "timing.json").read_text()), "cached": True}
@@ -444,7 +531,8 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=
         results[method], timing[method] = _run_method(
             config, method, (mc, ms), variables,
             dk_params if method in bo.DEEP_KERNELS else None, phantoms, keys, gt_fn, log,
-            cache_key=md.name, **({} if devices is None else {"devices": devices}))
+            cache_key=md.name, **dev_kw,
+            **({"program": ahead[method].result} if method in ahead else {}))
         if not writer:
             continue
         md.mkdir(parents=True, exist_ok=True)
@@ -455,6 +543,16 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=
         return
     timing["ground_truth_s"] = sum(t["ground_truth_s"] for t in timing.values()
                                    if not t.get("cached"))
+    if ahead:  # what a user waits for the compiles, overlapped on threads
+        done = [f.result() for f in (*ahead.values(), gt_compiled)]
+        timing["compile_ahead"] = {"threads": min(compile_threads, len(names)),
+                                   "programs": names,
+                                   "sum_compile_s": sum(p["trace_lower_s"] + p["xla_compile_s"]
+                                                        for p in done),
+                                   "compile_wall_s": max(p["compiled_at"] for p in done) - t_compile}
+        log(f"bo: {len(done)} programs compiled on {timing['compile_ahead']['threads']} threads "
+            f"in {timing['compile_ahead']['compile_wall_s']:.1f} s of wall time (one after the "
+            f"other: {timing['compile_ahead']['sum_compile_s']:.1f} s)")
     np.savez(d / "traces.npz", methods=np.array(config.methods),
              feedbacks=np.array(config.feedbacks), phantoms=np.array(config.phantoms),
              n_init=np.array(config.n_init),
@@ -485,13 +583,14 @@ def _barrier(name: str) -> None:
 
 
 def run_study(out, config: StudyConfig, *, log: Callable = print, stages=None,
-              devices=None) -> dict:
+              devices=None, compile_threads: int | None = None) -> dict:
     """Run (or resume) the study under ``out``; returns ``{stage: {"dir", "seconds", "cached"}}``.
 
     ``stages`` (default :data:`STAGE_FUNCS`) maps stage names to functions, so tests can inject
     failures or counters. ``devices``: shard the BO runs over the first N devices (default: all
     of them); the run keys do not depend on it, but the float32 rounding does, so a count > 1 is
     part of the BO stage's hash (:func:`stage_dirs`; docs/study.md says what is equal).
+    ``compile_threads``: see :func:`stage_bo` (the executables, so the numbers, are the same).
 
     Several processes (after ``jax.distributed.initialize``, ``out`` on a file system every
     process sees): process 0 computes and writes every stage but ``bo`` while the others wait at
@@ -537,7 +636,10 @@ def run_study(out, config: StudyConfig, *, log: Callable = print, stages=None,
         log(f"[{s}] running -> {d}" + (f" (resuming from {', '.join(sorted(kept))})" if kept else ""))
         t0 = time.perf_counter()
         inputs = {u: out / dirs[u][0] for u in UPSTREAM[s]}
-        extra = {"devices": devices} if s == "bo" and devices is not None else {}
+        extra = {}
+        if s == "bo":  # no results depend on these two (devices > 1 is in the stage's hash)
+            extra = {k: v for k, v in (("devices", devices), ("compile_threads", compile_threads))
+                     if v is not None}
         stages[s](config, d, inputs, log, **extra)
         sec = time.perf_counter() - t0
         if lead:

@@ -360,7 +360,7 @@ def timing_lines(bo_timing: dict) -> list[str]:
              "off": "cold compile (cache off)"}
     lines = []
     for method, t in bo_timing.items():
-        if not isinstance(t, dict):
+        if not isinstance(t, dict) or method == "compile_ahead":
             continue
         kind = words.get(t.get("compile_cache"), "compile")
         if t.get("cached"):
@@ -371,6 +371,11 @@ def timing_lines(bo_timing: dict) -> list[str]:
                      f"{t['run_s']:.1f} s" + (")" if t.get("cached") else ""))
     if "ground_truth_s" in bo_timing:
         lines.append(f"ground-truth re-scan (compile + run): {bo_timing['ground_truth_s']:.1f} s")
+    if "compile_ahead" in bo_timing:
+        a = bo_timing["compile_ahead"]
+        lines.append(f"compiled ahead on {a['threads']} threads: {len(a['programs'])} programs "
+                     f"({', '.join(a['programs'])}) in {a['compile_wall_s']:.1f} s of wall time "
+                     f"(one after the other: {a['sum_compile_s']:.1f} s)")
     return lines
 
 
