@@ -294,6 +294,37 @@ def test_cross_validation_writes_tables(ds, tmp_path):
     assert len(res["folds"]["ssop"]) == 2
 
 
+def test_cross_validation_cut_short_resumes_to_the_uninterrupted_numbers(ds, tmp_path):
+    a = data.load(ds, 32)
+    kw = dict(folds=3, configs=("ssop",), model_overrides=dict(TINY_CLS),
+              train_overrides=dict(FAST, epochs=1), progress=False, log=lambda *_: None)
+    whole = cv.run_cv(a, **kw)
+
+    class Cut(Exception):
+        pass
+
+    saved = {}
+
+    def cut_after_two(res):
+        saved["res"] = json.loads(json.dumps(res))  # what folds.json holds
+        if res["config"]["folds_done"] == 2:
+            raise Cut
+
+    with pytest.raises(Cut):
+        cv.run_cv(a, on_fold=cut_after_two, **kw)
+    trained = []
+    resumed = cv.run_cv(a, resume=saved["res"], on_fold=lambda r: trained.append(
+        r["config"]["folds_done"]), **kw)
+    assert trained == [3]  # only the third fold was trained again
+    assert resumed["folds"] == json.loads(json.dumps(whole["folds"]))
+    # another CV's results are refused, naming what differs
+    with pytest.raises(cv.ResumeMismatch, match="seed"):
+        cv.run_cv(a, resume=saved["res"], **{**kw, "seed": 1})
+    other = data.Arrays(a.images[::-1].copy(), a.grades[::-1].copy(), None, a.ids, a.split)
+    with pytest.raises(cv.ResumeMismatch, match="data_sha256"):
+        cv.run_cv(other, resume=saved["res"], **kw)
+
+
 def test_cli_train_then_score(ds, tmp_path, capsys):
     from jaxus.cli import main
 

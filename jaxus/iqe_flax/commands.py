@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import platform
 import sys
 import time
@@ -70,6 +71,10 @@ def add_subcommands(sub) -> None:
     p.add_argument("--test-size", type=float, default=0.1)
     p.add_argument("--configs", default="bilinear,ssop,dc,djb",
                    help="comma list of bilinear, ssop (Table I), dc, djb (Table II)")
+    p.add_argument("--fresh", action="store_true",
+                   help="start over, overwriting OUT/folds.json (by default a CV cut short goes "
+                        "on after its last finished fold; the results of another CV there are "
+                        "refused)")
     _model_args(p)
     p.set_defaults(func=_eval)
 
@@ -175,9 +180,23 @@ def _eval(args) -> int:
             paths["curves"] = cv.plot_curves(res, Path(args.out) / "val_curves.png")
         return paths
 
-    res = cv.run_cv(arrays, folds=args.folds, configs=configs, model_overrides=mo,
-                    train_overrides=_train_overrides(args), test_size=args.test_size,
-                    seed=args.seed, progress=not args.no_progress, on_fold=stamp)
+    previous = None
+    stored = Path(args.out) / "folds.json"
+    if stored.is_file() and not args.fresh:
+        try:
+            previous = json.loads(stored.read_text())
+        except (OSError, ValueError) as e:
+            print(f"eval-iqe: {stored} is unreadable ({e}); use --fresh to start over",
+                  file=sys.stderr)
+            return 2
+    try:
+        res = cv.run_cv(arrays, folds=args.folds, configs=configs, model_overrides=mo,
+                        train_overrides=_train_overrides(args), test_size=args.test_size,
+                        seed=args.seed, progress=not args.no_progress, on_fold=stamp,
+                        resume=previous)
+    except cv.ResumeMismatch as e:
+        print(f"eval-iqe: {stored}: {e}", file=sys.stderr)
+        return 2
     paths = stamp(res)
     for name in ("table1", "table2"):
         if name in paths:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import json
 import time
 from pathlib import Path
@@ -55,6 +56,36 @@ CV_CONFIGS = {
     "dc": ("unet", "dc"),
     "djb": ("unet", "djb"),
 }
+
+
+class ResumeMismatch(ValueError):
+    """A previous CV result that this CV cannot continue (other settings, models or data)."""
+
+
+def data_fingerprint(arrays) -> str:
+    """sha256 of the images, grades and (if any) masks: what the folds are cut from."""
+    h = hashlib.sha256()
+    for a in (arrays.images, arrays.grades, arrays.masks):
+        if a is not None:
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def _resume_from(res: dict, previous: dict) -> int:
+    """Copy ``previous``'s finished folds into ``res``; returns their number."""
+    new = json.loads(json.dumps(res["config"]))  # as the stored one went through JSON
+    old = previous.get("config", {})
+    keys = [k for k in new if k != "folds_done"]
+    differ = [k for k in keys if old.get(k) != new[k]]
+    if differ:
+        raise ResumeMismatch(
+            "the results there are of another cross-validation (differs in "
+            f"{', '.join(differ)}); start over with --fresh or give another --out")
+    done = int(old.get("folds_done", 0))
+    for part in ("folds", "seconds", "training"):
+        res[part] = {n: list(previous[part][n][:done]) for n in res[part]}
+    res["config"]["folds_done"] = done
+    return done
 
 
 def classification_metrics(y_true: np.ndarray, y_pred: np.ndarray, k: int = 5) -> dict:
@@ -104,7 +135,7 @@ def segmentation_metrics(masks: np.ndarray, prob: np.ndarray, threshold: float =
 
 def run_cv(arrays, folds: int = 10, configs=tuple(CV_CONFIGS), model_overrides=None,
            train_overrides=None, test_size: float = 0.1, seed: int = 0,
-           progress: bool = True, log=print, on_fold=None) -> dict:
+           progress: bool = True, log=print, on_fold=None, resume: dict | None = None) -> dict:
     """Cross-validate ``configs`` on ``arrays`` (:class:`jaxus.iqe_flax.data.Arrays`).
 
     Args:
@@ -112,6 +143,10 @@ def run_cv(arrays, folds: int = 10, configs=tuple(CV_CONFIGS), model_overrides=N
       train_overrides: dict passed to :func:`default_train_config` (e.g. ``epochs``).
       on_fold: called as ``on_fold(res)`` after every fold with the results so far (e.g. to write
         the tables incrementally, so a run cut short still leaves its finished folds).
+      resume: the results (``folds.json``) of an interrupted run of the same CV: its finished
+        folds are kept and the CV goes on from the next one (each fold trains from scratch with
+        seed + fold, so the numbers are those of an uninterrupted run). A result of another CV
+        (settings, models or data differ) raises :class:`ResumeMismatch`.
     Returns:
       ``{"folds": {name: [metrics per fold]}, "seconds": {name: [s per fold]}, "training": {name:
       [:func:`training_summary` per fold]}, "config": ...}``.
@@ -124,8 +159,15 @@ def run_cv(arrays, folds: int = 10, configs=tuple(CV_CONFIGS), model_overrides=N
            "training": {n: [] for n in configs}}
     res["config"] = {"folds": folds, "test_size": test_size, "seed": seed, "image_size": size,
                      "n_images": len(arrays), "model_overrides": _jsonable(model_overrides),
-                     "train_overrides": train_overrides, "folds_done": 0}
+                     "train_overrides": train_overrides, "configs": list(configs),
+                     "data_sha256": data_fingerprint(arrays), "folds_done": 0}
+    start = 0
+    if resume is not None:
+        start = _resume_from(res, resume)
+        log(f"resuming after fold {start} of {folds} (folds.json of the same CV)")
     for f, (tr, te) in enumerate(splits):
+        if f < start:
+            continue
         for name in configs:
             kind, loss = CV_CONFIGS[name]
             mo = dict(model_overrides)
