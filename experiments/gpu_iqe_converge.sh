@@ -44,7 +44,7 @@ echo "simulate: $(( $(date +%s) - t0 )) s" | tee -a "$log"
 common=(--data "$data" --folds "$folds" --dtype "${IQE_DTYPE:-bfloat16}" --val-fraction 0.1
         --monitor metric --schedule cosine --epochs "${IQE_EPOCHS:-30}" --patience "${IQE_PATIENCE:-6}"
         --no-progress "${model_args[@]}")
-timeout 560 $py -m jaxus.cli eval-iqe "${common[@]}" --out "$out/classifiers" \
+timeout "${IQE_CLS_TIMEOUT:-560}" $py -m jaxus.cli eval-iqe "${common[@]}" --out "$out/classifiers" \
   --configs ssop,bilinear --batch-size "${IQE_CLS_BATCH:-64}" --lr-scale linear --warmup-epochs 2 --min-epochs "${IQE_CLS_MIN_EPOCHS:-10}" \
   2>&1 | grep -v warp | tee -a "$log"
 echo "classifiers done: $(( $(date +%s) - t0 )) s" | tee -a "$log"

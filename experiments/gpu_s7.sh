@@ -35,8 +35,8 @@ stamp "A1/B/C start"
   stamp "A1 rc=${PIPESTATUS[0]}" ) &
 gpei=$!
 ( export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 XLA_PYTHON_CLIENT_PREALLOCATE=false
-  IQE_EPOCHS=20 IQE_PATIENCE=5 IQE_CLS_MIN_EPOCHS=8 IQE_UNET_MIN_EPOCHS=6 \
-    bash $E/gpu_iqe_converge.sh "$out/C" 3 780 > "$out/C/run.log" 2>&1
+  IQE_EPOCHS=20 IQE_PATIENCE=5 IQE_CLS_MIN_EPOCHS=8 IQE_UNET_MIN_EPOCHS=6 IQE_CLS_TIMEOUT=450 \
+    bash $E/gpu_iqe_converge.sh "$out/C" 3 720 > "$out/C/run.log" 2>&1
   stamp "C done" ) &
 conv=$!
 ( export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 XLA_PYTHON_CLIENT_PREALLOCATE=false STUDY_DIR=/tmp/study
