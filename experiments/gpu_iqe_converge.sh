@@ -45,13 +45,13 @@ common=(--data "$data" --folds "$folds" --dtype "${IQE_DTYPE:-bfloat16}" --val-f
         --monitor metric --schedule cosine --epochs "${IQE_EPOCHS:-30}" --patience "${IQE_PATIENCE:-6}"
         --no-progress "${model_args[@]}")
 timeout "${IQE_CLS_TIMEOUT:-560}" $py -m jaxus.cli eval-iqe "${common[@]}" --out "$out/classifiers" \
-  --configs ssop,bilinear --batch-size "${IQE_CLS_BATCH:-64}" --lr-scale linear --warmup-epochs 2 --min-epochs "${IQE_CLS_MIN_EPOCHS:-10}" \
+  --configs "${IQE_CLS_CONFIGS:-ssop,bilinear}" --batch-size "${IQE_CLS_BATCH:-64}" --lr-scale linear --warmup-epochs 2 --min-epochs "${IQE_CLS_MIN_EPOCHS:-10}" \
   2>&1 | grep -v warp | tee -a "$log"
 echo "classifiers done: $(( $(date +%s) - t0 )) s" | tee -a "$log"
 left=$(( budget - ($(date +%s) - t0) ))
 (( left < 120 )) && left=120
 timeout "$left" $py -m jaxus.cli eval-iqe "${common[@]}" --out "$out/unets" \
-  --configs djb,dc --batch-size 16 --warmup-epochs 1 --min-epochs "${IQE_UNET_MIN_EPOCHS:-8}" \
+  --configs "${IQE_UNET_CONFIGS:-djb,dc}" --batch-size 16 --warmup-epochs 1 --min-epochs "${IQE_UNET_MIN_EPOCHS:-8}" \
   2>&1 | grep -v warp | tee -a "$log"
 echo "unets done: $(( $(date +%s) - t0 )) s" | tee -a "$log"
 $py - "$out" <<'EOF' 2>&1 | tee -a "$log"

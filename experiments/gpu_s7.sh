@@ -35,7 +35,7 @@ stamp "A1/B/C start"
   stamp "A1 rc=${PIPESTATUS[0]}" ) &
 gpei=$!
 ( export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 XLA_PYTHON_CLIENT_PREALLOCATE=false
-  IQE_EPOCHS=20 IQE_PATIENCE=5 IQE_CLS_MIN_EPOCHS=8 IQE_UNET_MIN_EPOCHS=6 IQE_CLS_TIMEOUT=450 \
+  IQE_EPOCHS=20 IQE_PATIENCE=5 IQE_CLS_MIN_EPOCHS=8 IQE_UNET_MIN_EPOCHS=6 IQE_CLS_TIMEOUT=450 IQE_CLS_CONFIGS=ssop,bilinear IQE_UNET_CONFIGS=djb,dc \
     bash $E/gpu_iqe_converge.sh "$out/C" 3 720 > "$out/C/run.log" 2>&1
   stamp "C done" ) &
 conv=$!
