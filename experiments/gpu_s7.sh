@@ -1,15 +1,15 @@
 #!/usr/bin/env bash
 # Session 7's one GPU job (issues 12, 14, 15), most decisive first; every part writes under OUT as
 # it finishes, so a job cut by the device budget keeps what ran.
-#   A (A1 beside B and C on the shared GPU, A2 after them, alone):
+#   A (A1 beside B on the shared GPU; A2 after B and C, alone):
 #     1. 10 000 GP-EI runs x 50 steps (bench_botorch.py --parts jaxus --sizes 10000), cold compile
 #        apart from the run, with the quality reached;
 #     2. the paper-size closed loop (224 px, RN50+SSoP + U-Net w64 in bf16, DK) at 10 002 runs
 #        (2 feedbacks x 3 phantoms x 1667), its peak device memory; if it does not fit (one U-Net
 #        activation of 10 002 images of 224² x 64 channels in bf16 is 64 GB), 3 000, then 2 004;
-#   B and C side by side with A1 (all three on the GPU at once: their times are shared-GPU times):
+#   B beside A1 (both on the GPU at once: their times are shared-GPU times), then C alone:
 #     B. the paper study on the current world with the paper preset's converged IQE training
-#        (--runs 100), then the 600-pose phi_D ablation on its cached stages;
+#        (--runs 100); after C the 600-pose phi_D ablation on its cached stages;
 #     C. Tables I/II to convergence, 3 folds (experiments/gpu_iqe_converge.sh; at most 20 epochs,
 #        patience 5: the device budget left after failed starts);
 #   D (the GPU alone again): the paper-size closed loop (60 DK runs) cold then warm (exported
@@ -34,12 +34,7 @@ stamp "A1/B/C start"
     --out "$out/A/jaxus_10000.json" 2>&1 | quiet | tail -30 > "$out/A/jaxus_10000.log"
   stamp "A1 rc=${PIPESTATUS[0]}" ) &
 gpei=$!
-( export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 XLA_PYTHON_CLIENT_PREALLOCATE=false
-  IQE_EPOCHS=20 IQE_PATIENCE=5 IQE_CLS_MIN_EPOCHS=8 IQE_UNET_MIN_EPOCHS=6 IQE_CLS_TIMEOUT=450 IQE_CLS_CONFIGS=ssop,bilinear IQE_UNET_CONFIGS=djb,dc \
-    bash $E/gpu_iqe_converge.sh "$out/C" 3 720 > "$out/C/run.log" 2>&1
-  stamp "C done" ) &
-conv=$!
-( export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 XLA_PYTHON_CLIENT_PREALLOCATE=false STUDY_DIR=/tmp/study
+( export XLA_PYTHON_CLIENT_PREALLOCATE=false STUDY_DIR=/tmp/study
   study=/tmp/study
   run() { local name=$1; shift; mkdir -p "$out/B/$name"; local s=$SECONDS
     set -f
@@ -53,9 +48,19 @@ conv=$!
   run paper --preset paper --runs 100 && {
     cp $study/dk-*/curves.npz "$out/B/" 2>/dev/null
     for q in qc qs; do cp $study/iqe-*/$q/meta.json "$out/B/iqe_${q}_meta.json" 2>/dev/null; done
-    run abl_dk600 --preset paper --runs 100 --methods deep --set dk_per_phantom=300; } ) &
+    :; } ) &
 study=$!
-wait $gpei; wait $study; wait $conv
+wait $gpei; wait $study
+stamp "C start"
+( export XLA_PYTHON_CLIENT_PREALLOCATE=false
+  IQE_EPOCHS=20 IQE_PATIENCE=5 IQE_CLS_MIN_EPOCHS=8 IQE_UNET_MIN_EPOCHS=6 IQE_CLS_TIMEOUT=450 IQE_CLS_CONFIGS=ssop,bilinear IQE_UNET_CONFIGS=djb,dc \
+    bash $E/gpu_iqe_converge.sh "$out/C" 3 720 > "$out/C/run.log" 2>&1
+  stamp "C done" )
+( export STUDY_DIR=/tmp/study; mkdir -p "$out/B/abl_dk600"
+  python -m jaxus.cli study --out /tmp/study --no-png --preset paper --runs 100 --methods deep \
+    --set dk_per_phantom=300 2>&1 | quiet > "$out/B/abl_dk600/study.log"
+  cp /tmp/study/*.json /tmp/study/*.md /tmp/study/*.csv "$out/B/abl_dk600/" 2>/dev/null
+  stamp "B abl_dk600 done" )
 
 stamp "A2 start"
 for r in 1667 500 334; do
