@@ -20,6 +20,8 @@ run's regret and the timings, and prints a Markdown table.
 from __future__ import annotations
 
 import argparse
+import ast
+import dataclasses
 import json
 import platform
 import time
@@ -44,8 +46,23 @@ def _unit_objective(name):
     return quality
 
 
-def jaxus_runs(method: str, names: list[str], keys: jax.Array, base: bo.BOConfig) -> dict:
+def _overrides(items: list[str]) -> dict:
+    """``["mean='constant'", "num_iters=40"]`` -> {"mean": "constant", "num_iters": 40}."""
+    out = {}
+    for item in items:
+        k, v = item.split("=", 1)
+        try:
+            out[k] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            out[k] = v  # a bare string
+    return out
+
+
+def jaxus_runs(method: str, names: list[str], keys: jax.Array, base: bo.BOConfig,
+               fit_over: dict | None = None, cfg_over: dict | None = None) -> dict:
     cfg = bo.method_config(method, base)
+    if fit_over or cfg_over:  # variants of a method: FitConfig fields, then BOConfig fields
+        cfg = dataclasses.replace(cfg, fit=cfg.fit._replace(**(fit_over or {})), **(cfg_over or {}))
     branches = [_unit_objective(n) for n in names]
 
     def one(fn_id, key):
@@ -60,7 +77,7 @@ def jaxus_runs(method: str, names: list[str], keys: jax.Array, base: bo.BOConfig
     tr = jax.block_until_ready(compiled(ids, ks))
     t2 = time.perf_counter()
     best = -np.asarray(tr.best_so_far[:, -1], np.float64).reshape(len(names), -1)
-    out = {"compile_s": t1 - t0, "run_s": t2 - t1, "n_programs": 1}
+    out = {"compile_s": t1 - t0, "run_s": t2 - t1, "n_programs": 1, "config": repr(cfg)}
     for i, n in enumerate(names):
         out[n] = {"regret": (best[i] - objectives.ANALYTIC[n].minimum).tolist(),
                   "n_degenerate_fits": np.asarray(tr.n_degenerate_fits).reshape(len(names), -1)[i].tolist(),
@@ -117,12 +134,19 @@ def main(argv=None):
     ap.add_argument("--methods", nargs="*", default=["ard_matern52", "ard_rbf", "rbf", "turbo", "random"])
     ap.add_argument("--runs", type=int, default=20, help="jaxus runs per function and method")
     ap.add_argument("--botorch-runs", type=int, default=5, help="BoTorch runs per function (0: none)")
+    ap.add_argument("--botorch-start", type=int, default=0,
+                    help="first run key index of the BoTorch runs (to add runs to an earlier file)")
     ap.add_argument("--n-init", type=int, default=5)
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap.add_argument("--fit", nargs="*", default=[], metavar="FIELD=VALUE",
+                    help="override FitConfig fields of every jaxus method, e.g. mean=constant")
+    ap.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                    help="override BOConfig fields of every jaxus method, e.g. n_starts=16")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
+    fit_over, cfg_over = _overrides(args.fit), _overrides(args.set)
 
     base = bo.BOConfig(n_steps=args.steps, n_init=args.n_init, low=(0.0,) * D, high=(1.0,) * D)
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.runs)
@@ -130,7 +154,7 @@ def main(argv=None):
               "machine": {"platform": platform.platform(), "device": str(jax.devices()[0]),
                           "jax": jax.__version__}, "jaxus": {}, "botorch": {}}
     for m in args.methods:
-        r = jaxus_runs(m, args.functions, keys, base)
+        r = jaxus_runs(m, args.functions, keys, base, fit_over, cfg_over)
         result["jaxus"][m] = r
         print(f"jaxus {m}: compile {r['compile_s']:.1f} s, run {r['run_s']:.1f} s "
               f"({len(args.functions) * args.runs} runs)", flush=True)
@@ -141,15 +165,17 @@ def main(argv=None):
         torch.set_num_threads(args.threads)
         result["machine"] |= {"torch": torch.__version__, "botorch": botorch.__version__}
         result["function_check_max_rel_err"] = check_against_botorch(args.functions)
-        designs = np.asarray(jax.vmap(lambda k: bo.init(k, base).design)(keys[: args.botorch_runs]))
+        b0, b1 = args.botorch_start, args.botorch_start + args.botorch_runs
+        designs = np.asarray(jax.vmap(lambda k: bo.init(k, base).design)(keys[b0:b1]))
         for n in args.functions:
             regrets, times = [], []
-            for i in range(args.botorch_runs):
-                reg, t = botorch_run(n, designs[i], args.steps, args.seed * 1000 + i)
+            for i in range(b0, b1):
+                reg, t = botorch_run(n, designs[i - b0], args.steps, args.seed * 1000 + i)
                 regrets.append(reg)
                 times.append(t)
                 print(f"botorch {n} run {i}: regret {reg:.4g} ({t:.0f} s)", flush=True)
-            result["botorch"][n] = {"regret": regrets, "seconds_per_run": times}
+            result["botorch"][n] = {"regret": regrets, "seconds_per_run": times,
+                                    "run_keys": list(range(b0, b1))}
             if args.out:  # keep what is done
                 args.out.parent.mkdir(parents=True, exist_ok=True)
                 args.out.write_text(json.dumps(result, indent=1))
@@ -161,7 +187,7 @@ def main(argv=None):
         for m in args.methods:
             reg = result["jaxus"][m][n]["regret"]
             s = _summary(reg)
-            head = f"{np.mean(reg[:nb]):.3g}" if nb else "–"
+            head = f"{np.mean(reg[args.botorch_start:args.botorch_start + nb]):.3g}" if nb else "–"
             rows.append(f"| {n} | jaxus {m} | {s['n']} | {s['mean']:.3g} ± {s['se']:.2g} | "
                         f"{s['median']:.3g} | {head} |")
         if nb:

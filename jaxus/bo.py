@@ -159,6 +159,8 @@ class BOConfig:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         if self.fit.prior not in gp.PRIORS:
             raise ValueError(f"fit.prior must be one of {gp.PRIORS}, got {self.fit.prior!r}")
+        if self.fit.mean not in gp.MEANS:
+            raise ValueError(f"fit.mean must be one of {gp.MEANS}, got {self.fit.mean!r}")
         if self.kernel in DEEP_KERNELS and self.deep_kernel_params is None:
             raise ValueError(f"kernel={self.kernel!r} needs deep_kernel_params "
                              "(see jaxus.deep_kernel.train)")
@@ -399,6 +401,9 @@ def _acquire(state: BOState, config: BOConfig) -> tuple[jax.Array, BOState]:
     if config.kernel == "dkl":
         phi_params = _fine_tune(phi_params, params, data, config, kernel)
         phi, method_state = deep_kernel.features(phi_params), phi_params
+    if config.fit.mean == "constant":  # the GP of y − ĉ: EI is shift-invariant, so no shift back
+        c = gp.constant_mean(params, data, phi, kernel=kernel)
+        data = data._replace(y=jnp.where(data.mask, data.y - c, 0.0))
     post = gp.condition(params, data, phi, kernel=kernel)
     best = jnp.max(jnp.where(data.mask, data.y, -jnp.inf))
     acq_state = ei.AcqState(xi=jnp.asarray(config.xi, dtype) / sd,

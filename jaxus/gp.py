@@ -18,7 +18,10 @@ The hyperparameter fit (:func:`fit`) maximises the LML, or the LML plus a log pr
 :func:`log_prior`), with one gradient for every kernel: ∂LML/∂K = ½(ααᵀ − K⁻¹) is formed once and
 pulled back through the Gram matrix by ``jax.vjp`` (``_lml_fast``).
 
-The mean function is zero; standardise targets before calling (``bo.py`` does).
+The mean function is zero; standardise targets before calling (``bo.py`` does). A constant mean
+(GPyTorch's ``ConstantMean``, BoTorch's default) is ``FitConfig(mean="constant")``: the fit then
+maximises the LML profiled over the constant, whose maximiser for given θ is the generalised
+least-squares estimate ĉ(θ) = 1ᵀK⁻¹y / 1ᵀK⁻¹1 (:func:`constant_mean`); condition on y − ĉ.
 """
 
 from __future__ import annotations
@@ -52,6 +55,8 @@ __all__ = [
     "posterior",
     "log_marginal_likelihood",
     "log_prior",
+    "constant_mean",
+    "MEANS",
     "fit",
     "is_degenerate",
     "default_jitter",
@@ -257,7 +262,7 @@ def _lml_from(chol, alpha, y, mask) -> jax.Array:
 
 def log_marginal_likelihood(
     params: GPParams, data: Data, features: Features | None = None, jitter: float | None = None,
-    kernel: Kernel = rbf,
+    kernel: Kernel = rbf, mean: str = "zero",
 ) -> jax.Array:
     """Log marginal likelihood of the observed (unmasked) targets:
 
@@ -265,11 +270,47 @@ def log_marginal_likelihood(
 
     with n the number of unmasked rows. Returns a scalar. Differentiating this uses plain autodiff
     through the Cholesky; :func:`fit` uses the same value with the cheaper gradient of
-    ``_lml_fast``.
+    ``_lml_fast``. ``mean="constant"``: the LML of y − ĉ(θ) with the GLS constant ĉ(θ) of
+    :func:`constant_mean` (the LML maximised over a constant mean: the profile likelihood).
     """
+    _check_mean(mean)
     z, y = _masked_inputs(data, features)
+    if mean == "constant":
+        chol, alpha, yc, _ = _solve_const(params, z, y, data.mask, kernel, jitter)
+        return _lml_from(chol, alpha, yc, data.mask)
     chol, alpha = _solve(params, z, y, data.mask, kernel, jitter)
     return _lml_from(chol, alpha, y, data.mask)
+
+
+MEANS = ("zero", "constant")
+
+
+def _check_mean(mean: str) -> None:
+    if mean not in MEANS:
+        raise ValueError(f"mean must be one of {MEANS}, got {mean!r}")
+
+
+def _solve_const(params, z, y, mask, kernel, jitter):
+    """(chol, alpha, y − ĉ, ĉ) with the GLS constant ĉ = 1ᵀK⁻¹y / 1ᵀK⁻¹1 over the unmasked rows
+    and alpha = K⁻¹(y − ĉ) (zero on masked rows); ĉ = 0 without data."""
+    chol = jnp.linalg.cholesky(_noisy_gram(params, z, mask, kernel, jitter))
+    ones = mask.astype(y.dtype)
+    a0 = jax.scipy.linalg.cho_solve((chol, True), y)
+    b = jax.scipy.linalg.cho_solve((chol, True), ones)
+    den = jnp.dot(ones, b)
+    c = jnp.where(den > 0, jnp.dot(ones, a0) / jnp.where(den > 0, den, 1.0), 0.0)
+    return chol, a0 - c * b, y - c * ones, c
+
+
+def constant_mean(
+    params: GPParams, data: Data, features: Features | None = None, jitter: float | None = None,
+    kernel: Kernel = rbf,
+) -> jax.Array:
+    """The constant mean that maximises the LML at θ = ``params``: the generalised least-squares
+    estimate ĉ = 1ᵀ(K + σ_w I)⁻¹y / 1ᵀ(K + σ_w I)⁻¹1 over the unmasked rows (0 without data).
+    Condition on ``y − ĉ`` (and add ĉ back to the posterior mean) for a GP with a constant mean."""
+    z, y = _masked_inputs(data, features)
+    return _solve_const(params, z, y, data.mask, kernel, jitter)[3]
 
 
 def _zero_cotangent(a):
@@ -312,10 +353,32 @@ def _lml_inputs_bwd(kernel, jitter, res, g):
 _lml_inputs.defvjp(_lml_inputs_fwd, _lml_inputs_bwd)
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5))
+def _lml_inputs_const(params: GPParams, z: jax.Array, y: jax.Array, mask: jax.Array,
+                      kernel: Kernel, jitter) -> jax.Array:
+    """``_lml_inputs`` profiled over a constant mean: the LML of y − ĉ(θ). Its gradient is
+    ``_lml_inputs``'s at fixed ĉ, with α = K⁻¹(y − ĉ): ∂LML/∂ĉ = 0 at the GLS estimate, so ĉ's
+    own dependence on θ, z and y drops out (envelope theorem)."""
+    chol, alpha, yc, _ = _solve_const(params, z, y, mask, kernel, jitter)
+    return _lml_from(chol, alpha, yc, mask)
+
+
+def _lml_inputs_const_fwd(params, z, y, mask, kernel, jitter):
+    chol, alpha, yc, _ = _solve_const(params, z, y, mask, kernel, jitter)
+    return _lml_from(chol, alpha, yc, mask), (params, z, mask, chol, alpha)
+
+
+_lml_inputs_const.defvjp(_lml_inputs_const_fwd, _lml_inputs_bwd)
+
+
 def _lml_fast(params: GPParams, data: Data, features: Features | None = None,
-              jitter: float | None = None, kernel: Kernel = rbf) -> jax.Array:
-    """:func:`log_marginal_likelihood` with the gradient of ``_lml_inputs``."""
+              jitter: float | None = None, kernel: Kernel = rbf, mean: str = "zero") -> jax.Array:
+    """:func:`log_marginal_likelihood` with the gradient of ``_lml_inputs`` (``_lml_inputs_const``
+    for ``mean="constant"``)."""
+    _check_mean(mean)
     z, y = _masked_inputs(data, features)
+    if mean == "constant":
+        return _lml_inputs_const(params, z, y, data.mask, kernel, jitter)
     return _lml_inputs(params, z, y, data.mask, kernel, jitter)
 
 
@@ -356,7 +419,10 @@ class FitConfig(NamedTuple):
     Deep-Kernel feature): the bounds keep the length-scale from collapsing onto the data and the
     noise from swallowing the signal. A length-scale bound applies to each ARD length-scale; equal
     lower and upper bounds fix that hyperparameter. ``prior`` is one of :data:`PRIORS` (see
-    :func:`log_prior`): with a prior the fit is a MAP estimate, LML + log prior.
+    :func:`log_prior`): with a prior the fit is a MAP estimate, LML + log prior. ``mean`` is one
+    of :data:`MEANS`: ``"zero"`` (the paper's GP on standardised targets) or ``"constant"`` (a
+    constant mean fitted with θ, as GPyTorch's ``ConstantMean``: the LML profiled over it, see
+    :func:`constant_mean`; the caller conditions on y − ĉ).
     """
 
     lengthscale: tuple[float, float] = (0.05, 10.0)
@@ -366,6 +432,7 @@ class FitConfig(NamedTuple):
     memory_size: int = 5
     max_backtracking_steps: int = 12
     prior: str = "none"
+    mean: str = "zero"
 
 
 def is_degenerate(params: GPParams, config: FitConfig = FitConfig()) -> jax.Array:
@@ -511,7 +578,7 @@ def fit(
 
     def objective(u):
         theta = unravel(_to_theta(u, lo, hi))
-        value = _lml_fast(theta, data, features, jitter, kernel)
+        value = _lml_fast(theta, data, features, jitter, kernel, config.mean)
         if config.prior != "none":
             value = value + log_prior(theta, dim, config.prior)
         return -value

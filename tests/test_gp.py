@@ -345,3 +345,76 @@ def test_is_degenerate_flags_degenerate_fits():
     collapsed = gp.init_params(lengthscale_shape=(3,))._replace(
         log_lengthscale=jnp.log(jnp.asarray([1.0, 0.05, 1.0])))
     assert bool(gp.is_degenerate(collapsed)) and not bool(gp.is_degenerate(gp.init_params()))
+
+
+def test_constant_mean_is_the_gls_estimate_and_maximises_the_lml():
+    """ĉ = 1ᵀK⁻¹y / 1ᵀK⁻¹1 (NumPy reference on the unpadded data, NaN padding behind the mask),
+    the profile LML is the zero-mean LML of y − ĉ, and no other constant does better."""
+    with jax.enable_x64(True):
+        data = _data(5, 9, n_max=12)
+        data = data._replace(y=jnp.where(data.mask, data.y + 3.0, data.y))  # far from zero mean
+        params = gp.GPParams(jnp.log(jnp.array([0.4, 0.8, 1.5])), jnp.log(1.3), jnp.log(0.02))
+        kern = kernels.matern52
+        m = np.asarray(data.mask)
+        x, y = np.asarray(data.x)[m], np.asarray(data.y)[m]
+        kk = np.asarray(gp.gram(params, jnp.asarray(x), jnp.asarray(x), kern))
+        kinv = np.linalg.inv(kk + (0.02 + 1e-10 * 1.3) * np.eye(len(x)))
+        ref = kinv.sum(0) @ y / kinv.sum()
+        c = gp.constant_mean(params, data, kernel=kern)
+        assert_allclose(c, ref, rtol=1e-10)
+        prof = float(gp.log_marginal_likelihood(params, data, kernel=kern, mean="constant"))
+        shifted = data._replace(y=jnp.where(data.mask, data.y - c, data.y))
+        assert_allclose(prof, gp.log_marginal_likelihood(params, shifted, kernel=kern), rtol=1e-12)
+        for dc in (-0.1, 0.1, -1.0, 1.0):
+            other = data._replace(y=jnp.where(data.mask, data.y - c - dc, data.y))
+            assert float(gp.log_marginal_likelihood(params, other, kernel=kern)) < prof
+        assert prof > float(gp.log_marginal_likelihood(params, data, kernel=kern))
+        with pytest.raises(ValueError, match="mean"):
+            gp.log_marginal_likelihood(params, data, mean="linear")
+
+
+@pytest.mark.parametrize("name", ["ard_rbf", "ard_matern52"])
+def test_constant_mean_lml_gradient_matches_autodiff(name):
+    """The fast gradient of the profile LML (ĉ held fixed: envelope theorem) equals autodiff
+    through ĉ(θ) and the Cholesky, in θ and in the inputs."""
+    with jax.enable_x64(True):
+        kern = kernels.KERNELS[name].fn
+        data = _data(6, 8, n_max=11)
+        params = gp.GPParams(jnp.log(jnp.array([0.5, 0.9])), jnp.log(1.2), jnp.log(0.03))
+        w = jnp.asarray(np.random.default_rng(1).normal(size=(3, 2)))
+
+        def feats(mm):
+            return lambda x: jnp.tanh(x @ mm)
+
+        def auto(p, mm):
+            return gp.log_marginal_likelihood(p, data, feats(mm), None, kern, "constant")
+
+        def fast(p, mm):
+            return gp._lml_fast(p, data, feats(mm), None, kern, "constant")
+
+        assert_allclose(fast(params, w), auto(params, w), rtol=1e-12)
+        ga = jax.jit(jax.grad(auto, argnums=(0, 1)))(params, w)
+        gf = jax.jit(jax.grad(fast, argnums=(0, 1)))(params, w)
+        for a, b in zip(jax.tree.leaves(ga), jax.tree.leaves(gf), strict=True):
+            assert np.all(np.isfinite(np.asarray(b)))
+            assert_allclose(b, a, rtol=1e-7, atol=1e-9)
+
+
+def test_constant_mean_fit_is_shift_invariant_and_beats_a_zero_mean():
+    """Fitting a constant mean with θ: on targets shifted by +5 it beats the zero-mean fit by far,
+    and reaches the same profile LML as on the unshifted targets (the constant absorbs the shift)."""
+    with jax.enable_x64(True):
+        data = _data(2, 20, n_max=24)
+        shifted = data._replace(y=jnp.where(data.mask, data.y + 5.0, data.y))
+        cfg = gp.FitConfig(num_iters=60, lengthscale=(0.025, 100.0), signal_var=(0.05, 50.0))
+        p0 = gp.init_params(dtype=jnp.float64)
+        fit = jax.jit(gp.fit, static_argnames=("config", "kernel"))
+        zero = fit(p0, shifted, config=cfg)
+        const = fit(p0, shifted, config=cfg._replace(mean="constant"))
+        v_zero = float(lml(zero, shifted))
+        v_const = float(gp.log_marginal_likelihood(const, shifted, mean="constant"))
+        assert v_const > v_zero + 1.0
+        # and the constant fit is invariant to the shift (up to the optimiser)
+        const0 = fit(p0, data, config=cfg._replace(mean="constant"))
+        assert_allclose(gp.log_marginal_likelihood(const0, data, mean="constant"), v_const,
+                        rtol=1e-4)
