@@ -140,7 +140,8 @@ def main(argv=None):
         "std_jaxus_median": float(np.median(sj)),
         "logei_argmax_botorch": xs[ib].round(3).tolist(), "logei_argmax_jaxus": xs[ij].round(3).tolist(),
         "argmax_dist": float(np.linalg.norm(xs[ib] - xs[ij])),
-        "f_at_argmax_botorch": float(q(jnp.asarray(xs[ib]))), "f_at_argmax_jaxus": float(q(jnp.asarray(xs[ij]))),
+        "f_at_argmax_botorch": float(q(jnp.asarray(xs[ib]))),
+        "f_at_argmax_jaxus": float(q(jnp.asarray(xs[ij]))),
         "best_y": float(y.max()),
     }
     print(json.dumps(res, indent=1))

@@ -185,7 +185,7 @@ class BOConfig:
 
 # The named methods of the baselines study: field overrides on a base config.
 _BOTORCH_FIT = gp.FitConfig(lengthscale=(0.025, 100.0), signal_var=(1.0, 1.0), prior="dim_scaled",
-                            num_iters=20)
+                            num_iters=20, mean="constant")
 _BOTORCH_LIKE = dict(acquisition="logei", xi=0.0, fit=_BOTORCH_FIT)
 _METHODS: dict[str, dict] = {
     "random": dict(method="random"),
@@ -193,7 +193,9 @@ _METHODS: dict[str, dict] = {
     "rbf": dict(),  # the paper's baseline: isotropic RBF + EI, ξ = 0.1
     "ard_rbf": dict(kernel="ard_rbf", **_BOTORCH_LIKE),
     "ard_matern52": dict(kernel="ard_matern52", **_BOTORCH_LIKE),
-    "turbo": dict(method="turbo", kernel="ard_matern52", **_BOTORCH_LIKE),
+    # TuRBO keeps session 6's zero-mean model (measured so); the constant mean is unmeasured there
+    "turbo": dict(method="turbo", kernel="ard_matern52",
+                  **(_BOTORCH_LIKE | dict(fit=_BOTORCH_FIT._replace(mean="zero")))),
     "deep": dict(kernel="deep"),  # the paper's Deep Kernel, frozen φ_D
     "dkl": dict(kernel="dkl"),
 }
@@ -206,7 +208,9 @@ def method_config(name: str, base: BOConfig | None = None, deep_kernel_params=No
 
     "ard_rbf" and "ard_matern52" are BoTorch's current default model and acquisition (≥ 0.12:
     ARD length-scales with the dimension-scaled prior, no output scale — here σ_r fixed to 1 by
-    equal bounds —, log-EI without margin); "turbo" is TuRBO-1 with that model.
+    equal bounds —, a fitted constant mean (``ConstantMean``; ``FitConfig.mean="constant"``),
+    log-EI without margin); "turbo" is TuRBO-1 with that model but a zero mean. (BoTorch's default
+    kernel is the RBF; "ard_matern52" is the same model with Matérn-5/2.)
     """
     if name not in _METHODS:
         raise ValueError(f"unknown method {name!r}; choose one of {METHOD_NAMES}")

@@ -295,8 +295,11 @@ def _solve_const(params, z, y, mask, kernel, jitter):
     and alpha = K⁻¹(y − ĉ) (zero on masked rows); ĉ = 0 without data."""
     chol = jnp.linalg.cholesky(_noisy_gram(params, z, mask, kernel, jitter))
     ones = mask.astype(y.dtype)
-    a0 = jax.scipy.linalg.cho_solve((chol, True), y)
-    b = jax.scipy.linalg.cho_solve((chol, True), ones)
+    # ONE solve with two right-hand sides: two independent solves may run concurrently in XLA's
+    # CPU runtime, and jaxlib's batched LAPACK trsm then deadlocked on the shared thread pool
+    # (seen twice on the 2-core CPU, every thread waiting in lapack_strsm_ffi's ParallelBatchMap)
+    sol = jax.scipy.linalg.cho_solve((chol, True), jnp.stack([y, ones], axis=-1))
+    a0, b = sol[:, 0], sol[:, 1]
     den = jnp.dot(ones, b)
     c = jnp.where(den > 0, jnp.dot(ones, a0) / jnp.where(den > 0, den, 1.0), 0.0)
     return chol, a0 - c * b, y - c * ones, c
