@@ -105,7 +105,8 @@ def check_against_botorch(names: list[str]) -> dict:
     return err
 
 
-def botorch_run(name: str, design: np.ndarray, n_steps: int, seed: int) -> tuple[float, float]:
+def botorch_run(name: str, design: np.ndarray, n_steps: int, seed: int,
+                kernel: str = "rbf") -> tuple[float, float]:
     import torch
 
     f = objectives.ANALYTIC[name]
@@ -116,8 +117,8 @@ def botorch_run(name: str, design: np.ndarray, n_steps: int, seed: int) -> tuple
             return torch.tensor(np.asarray(quality(jnp.asarray(u.numpy()))), dtype=torch.float64)[:, None]
 
     t0 = time.perf_counter()
-    _, y, _ = botorch_loop.run(evaluate, design, n_steps, botorch_loop.default_model,
-                               botorch_loop.log_ei, seed=seed)
+    model = botorch_loop.default_model if kernel == "rbf" else botorch_loop.matern_model
+    _, y, _ = botorch_loop.run(evaluate, design, n_steps, model, botorch_loop.log_ei, seed=seed)
     return float(-y.max()) - f.minimum, time.perf_counter() - t0
 
 
@@ -140,6 +141,8 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap.add_argument("--botorch-kernel", default="rbf", choices=["rbf", "matern"],
+                    help="BoTorch's default RBF, or its Matérn-5/2 variant (jaxus's ard_matern52)")
     ap.add_argument("--fit", nargs="*", default=[], metavar="FIELD=VALUE",
                     help="override FitConfig fields of every jaxus method, e.g. mean=constant")
     ap.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
@@ -170,7 +173,8 @@ def main(argv=None):
         for n in args.functions:
             regrets, times = [], []
             for i in range(b0, b1):
-                reg, t = botorch_run(n, designs[i - b0], args.steps, args.seed * 1000 + i)
+                reg, t = botorch_run(n, designs[i - b0], args.steps, args.seed * 1000 + i,
+                                     args.botorch_kernel)
                 regrets.append(reg)
                 times.append(t)
                 print(f"botorch {n} run {i}: regret {reg:.4g} ({t:.0f} s)", flush=True)

@@ -32,6 +32,16 @@ def default_model(x, y):
     return SingleTaskGP(x, y).to(x)  # .to: every module on x's device and dtype
 
 
+def matern_model(x, y):
+    """``SingleTaskGP`` with its default covariance's Matérn-5/2 variant
+    (``get_covar_module_with_dim_scaled_prior(use_rbf_kernel=False)``): jaxus's ``ard_matern52``."""
+    from botorch.models import SingleTaskGP
+    from botorch.models.utils.gpytorch_modules import get_covar_module_with_dim_scaled_prior
+
+    covar = get_covar_module_with_dim_scaled_prior(x.shape[-1], use_rbf_kernel=False)
+    return SingleTaskGP(x, y, covar_module=covar).to(x)
+
+
 def isotropic_rbf_model(x, y):
     """``SingleTaskGP`` with one length-scale: ``ScaleKernel(RBFKernel())`` (no ARD, no priors on
     the kernel), BoTorch's default likelihood and ``Standardize`` outcome transform."""

@@ -7,7 +7,8 @@ Data: the first ``n`` points of a jaxus ``ard_matern52`` BO run (key ``--key``) 
 (so clustered like BO data), quality = −f. BoTorch: ``SingleTaskGP`` defaults (ARD RBF, or Matérn-5/2
 with ``--kernel matern``, dimension-scaled prior, ConstantMean, Standardize), ``fit_gpytorch_mll``.
 jaxus: ``gp.fit`` with the method's FitConfig from ``bo``'s initial params and default restarts,
-on ``bo._standardise``d targets.
+on ``bo._standardise``d targets (ddof 0; BoTorch's Standardize has ddof 1: constants and noise are
+converted where one library's θ is evaluated by the other). Objectives: LML + log prior, summed.
 """
 
 from __future__ import annotations
@@ -89,10 +90,12 @@ def main(argv=None):
     p0 = bo._init_params(cfg, d)
     pj = gp.fit(p0, sdata, None, cfg.fit, kernel=kern)
 
-    def jx_obj(params, mean_const=0.0):
+    def jx_obj(params, mean_const=0.0, mean="zero"):
         dd = sdata._replace(y=sdata.y - mean_const)
-        v = gp.log_marginal_likelihood(params, dd, kernel=kern)
+        v = gp.log_marginal_likelihood(params, dd, kernel=kern, mean=mean)
         return float(v + gp.log_prior(params, d, cfg.fit.prior))
+
+    c_j = float(gp.constant_mean(pj, sdata, kernel=kern)) if cfg.fit.mean == "constant" else 0.0
 
     # --- BoTorch fit
     model, tx, ty = botorch_model(x, y, args.kernel)
@@ -104,14 +107,14 @@ def main(argv=None):
     # jaxus θ in BoTorch's objective: scale ddof0 → ddof1 (y_bt = c·y_jx, c = s0/s1)
     c = float(np.sqrt((n - 1) / n))
     ls_j, noise_j = np.exp(np.asarray(pj.log_lengthscale)), float(np.exp(pj.log_noise_var))
-    obj_b_at_j = botorch_objective(model, ls_j, noise_j, 0.0)
-    obj_b_at_j_scaled = botorch_objective(model, ls_j, noise_j * c**2, 0.0)
+    obj_b_at_j = botorch_objective(model, ls_j, noise_j, c_j * c)
+    obj_b_at_j_scaled = botorch_objective(model, ls_j, noise_j * c**2, c_j * c)
     pb = gp.GPParams(jnp.log(jnp.asarray(ls_b)), jnp.zeros(()), jnp.log(jnp.asarray(noise_b)))
     res = {
         "function": args.function, "n": n, "key": args.key, "kernel": args.kernel, "method": method,
         "jaxus": {"lengthscale": ls_j.tolist(), "signal_var": float(np.exp(pj.log_signal_var)),
-                  "noise": noise_j, "mean_const": 0.0,
-                  "obj_jaxus": jx_obj(pj), "obj_botorch": obj_b_at_j,
+                  "noise": noise_j, "mean_const": c_j, "fit_mean": cfg.fit.mean,
+                  "obj_jaxus": jx_obj(pj, c_j), "obj_botorch": obj_b_at_j,
                   "obj_botorch_noise_rescaled": obj_b_at_j_scaled},
         "botorch": {"lengthscale": ls_b.tolist(), "noise": noise_b, "mean_const": const_b,
                     "obj_botorch": obj_b_at_b, "obj_jaxus_const0": jx_obj(pb),
@@ -128,9 +131,9 @@ def main(argv=None):
         post = model.posterior(torch.tensor(xs))
         mb, sb = post.mean[:, 0].numpy(), post.variance[:, 0].sqrt().numpy()
         lei_b = LogExpectedImprovement(model, best_f=ty.max())(torch.tensor(xs)[:, None, :]).numpy()
-    postj = gp.condition(pj, sdata, kernel=kern)
+    postj = gp.condition(pj, sdata._replace(y=sdata.y - c_j), kernel=kern)
     mj, vj = gp.predict(postj, jnp.asarray(xs), kernel=kern)
-    mj = np.asarray(ymean + ysd * mj)
+    mj = np.asarray(ymean + ysd * (mj + c_j))
     sj = np.asarray(ysd * jnp.sqrt(vj))
     lei_j = np.asarray(ei.log_expected_improvement(jnp.asarray(mj), jnp.asarray(sj), y.max(), 0.0))
     ib, ij = int(np.argmax(lei_b)), int(np.argmax(lei_j))

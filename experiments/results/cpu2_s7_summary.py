@@ -15,7 +15,8 @@ FNS = ["hartmann6", "levy6", "styblinski_tang6", "ackley6"]
 def botorch_by_key():
     out = {f: {} for f in FNS}
     files = [os.path.join(HERE, "cpu2_s6_vs_botorch_botorch.json")] + sorted(
-        glob.glob(os.path.join(HERE, "cpu2_s7_vs_botorch_botorch_*.json")))
+        p for p in glob.glob(os.path.join(HERE, "cpu2_s7_vs_botorch_botorch_*.json"))
+        if "matern" not in p)
     for path in files:
         r = json.load(open(path))
         for f, d in r["botorch"].items():

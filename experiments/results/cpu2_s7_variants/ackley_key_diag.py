@@ -21,5 +21,6 @@ ls, nv = np.exp(np.asarray(p.log_lengthscale)), np.exp(np.asarray(p.log_noise_va
 deg = np.asarray(gp.is_degenerate(p, cfg.fit))
 np.set_printoptions(precision=3, suppress=True, linewidth=150)
 for i in range(0, 50, 5):
-    print(i, "ls", ls[i], "noise %.4g" % nv[i], "degenerate", bool(deg[i]), "best %.3f" % -tr.best_so_far[5 + i])
+    print(i, "ls", ls[i], f"noise {nv[i]:.4g}", "degenerate", bool(deg[i]),
+          f"best {-float(tr.best_so_far[5 + i]):.3f}")
 print("degenerate", int(deg.sum()), "final regret", float(-tr.best_so_far[-1]))
