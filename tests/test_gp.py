@@ -31,6 +31,16 @@ def _data(seed, n, d=3, n_max=None, dtype=np.float64):
     return gp.Data(jnp.asarray(x), jnp.asarray(y), jnp.asarray(mask))
 
 
+def _assert_value_and_gradients_match(fast, auto, params, w):
+    """The closed-form LML and its θ- and input-gradient equal autodiff's (float64)."""
+    assert_allclose(fast(params, w), auto(params, w), rtol=1e-12)
+    ga = jax.jit(jax.grad(auto, argnums=(0, 1)))(params, w)
+    gf = jax.jit(jax.grad(fast, argnums=(0, 1)))(params, w)
+    for a, b in zip(jax.tree.leaves(ga), jax.tree.leaves(gf), strict=True):
+        assert np.all(np.isfinite(np.asarray(b)))
+        assert_allclose(b, a, rtol=1e-7, atol=1e-9)
+
+
 hyper = st.tuples(
     st.floats(0.1, 3.0), st.floats(0.1, 5.0), st.floats(1e-3, 0.5), st.integers(0, 10_000)
 )
@@ -138,12 +148,7 @@ def test_generic_lml_gradient_matches_autodiff(name):
 
         shape2 = kernels.lengthscale_shape(name, 2)
         params = params._replace(log_lengthscale=jnp.log(jnp.full(shape2, 0.6)))
-        assert_allclose(fast(params, w), auto(params, w), rtol=1e-12)
-        ga = jax.jit(jax.grad(auto, argnums=(0, 1)))(params, w)
-        gf = jax.jit(jax.grad(fast, argnums=(0, 1)))(params, w)
-        for a, b in zip(jax.tree.leaves(ga), jax.tree.leaves(gf), strict=True):
-            assert np.all(np.isfinite(np.asarray(b)))
-            assert_allclose(b, a, rtol=1e-7, atol=1e-9)
+        _assert_value_and_gradients_match(fast, auto, params, w)
 
 
 def test_tri_inv_both_paths_agree():
@@ -392,12 +397,7 @@ def test_constant_mean_lml_gradient_matches_autodiff(name):
         def fast(p, mm):
             return gp._lml_fast(p, data, feats(mm), None, kern, "constant")
 
-        assert_allclose(fast(params, w), auto(params, w), rtol=1e-12)
-        ga = jax.jit(jax.grad(auto, argnums=(0, 1)))(params, w)
-        gf = jax.jit(jax.grad(fast, argnums=(0, 1)))(params, w)
-        for a, b in zip(jax.tree.leaves(ga), jax.tree.leaves(gf), strict=True):
-            assert np.all(np.isfinite(np.asarray(b)))
-            assert_allclose(b, a, rtol=1e-7, atol=1e-9)
+        _assert_value_and_gradients_match(fast, auto, params, w)
 
 
 def test_constant_mean_fit_is_shift_invariant_and_beats_a_zero_mean():
