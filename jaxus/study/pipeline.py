@@ -516,9 +516,11 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=
     ahead = (compile_ahead(lower_or_gt, names, min(compile_threads, len(names)))
              if compile_threads > 1 and todo else {})
     if GT in ahead:
-        gt_compiled = ahead.pop(GT)
+        gt_compiled, gt_jit = ahead.pop(GT), gt_fn
 
         def gt_fn(phantoms, index, poses):  # noqa: F811 - the same program, compiled ahead
+            if poses.dtype != jnp.float32 or index.dtype != jnp.int32:  # not what was compiled
+                return gt_jit(phantoms, index, poses)
             return gt_compiled.result()["compiled"](phantoms, index, poses)
     for method in tqdm(config.methods, desc="bo", unit="method", disable=not writer):
         md = dirs[method]
