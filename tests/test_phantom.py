@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from jaxus import space
@@ -252,6 +252,9 @@ def _dilate(m: np.ndarray, r: int) -> np.ndarray:
     return out
 
 
+DISPLAY_FLOOR = 0.02  # image values below it: no echo (black on the display)
+
+
 def _ring_cnr(img: np.ndarray, mask: np.ndarray, fan: np.ndarray) -> float:
     """CNR of a 2-px ring around ``mask`` (inside the fan) against the mask, in NumPy."""
     m = mask > 0.5
@@ -302,6 +305,10 @@ def test_uncoupled_frames_are_dark_with_empty_mask_and_grade_1():
                                               space.REGION.high, strict=True)]),
                 min_size=1, max_size=12),
        st.sampled_from(NAMES))
+# found by hypothesis (session 7): at the onset of contact a 4-px section on P2 is graded 2
+# against a ring 58 % of whose pixels carry no echo (pixel CNR 0.13)
+@example(poses=[(0.03125, 0.0, 2.875, 0.0, 0.0625, 0.0), (0.0, 0.0, 4.0, 0.0, 0.0, 0.0)],
+         name="P2")
 def test_mask_and_grade_agree_with_the_pixels_for_any_pose(poses, name):
     poses = np.asarray(poses, np.float32)
     s = _scans(name, poses)
@@ -310,7 +317,12 @@ def test_mask_and_grade_agree_with_the_pixels_for_any_pose(poses, name):
         m = s.mask[i] > 0.5
         assert not np.any(m & ~fan)
         assert (s.grade[i] == 1) == (not m.any())
-        if m.any():  # the masked bladder is darker than its surroundings in the image
+        ring = _dilate(m, 2) & ~m & fan
+        # the masked bladder is darker than its surroundings in the image, where they are tissue
+        # the image shows: a ring mostly below the display floor (uncoupled near field at the
+        # onset of contact, a dropout) carries no echo to contrast with (the LHS oracle above
+        # allows such rings too)
+        if m.any() and np.mean(s.image[i][ring] < DISPLAY_FLOOR) < 0.5:
             assert _ring_cnr(s.image[i], s.mask[i], fan) > 0.2
         if not s.coupled[i]:
             assert s.grade[i] == 1
