@@ -299,7 +299,10 @@ def test_uncoupled_frames_are_dark_with_empty_mask_and_grade_1():
     assert np.all(s.image[:, deep].mean(1) < 0.1), s.image[:, deep].mean(1)
 
 
-@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# derandomize: the same 8 examples in every run (hypothesis's seed from the test's name), so CI is
+# reproducible; the counterexamples found so far stay in the suite as explicit examples below
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow],
+          derandomize=True)
 @given(st.lists(st.tuples(*[st.floats(float(lo), float(hi), allow_nan=False)
                             for lo, hi in zip((*space.REGION.low[:2], 0.2, *space.REGION.low[3:]),
                                               space.REGION.high, strict=True)]),
@@ -309,6 +312,10 @@ def test_uncoupled_frames_are_dark_with_empty_mask_and_grade_1():
 # against a ring 58 % of whose pixels carry no echo (pixel CNR 0.13)
 @example(poses=[(0.03125, 0.0, 2.875, 0.0, 0.0625, 0.0), (0.0, 0.0, 4.0, 0.0, 0.0, 0.0)],
          name="P2")
+# a known defect (found by hypothesis, session 7; issue 15): a well-coupled pose at 10 N on P0
+# whose masked section is not darker than its echo-bearing surroundings (pixel CNR -0.006)
+@example(poses=[(0.001953125, -0.016200845872671177, 10.0, 0.0, 0.0, 0.0)], name="P0").xfail(
+    raises=AssertionError, reason="mask marks a section the image does not show dark (issue 15)")
 def test_mask_and_grade_agree_with_the_pixels_for_any_pose(poses, name):
     poses = np.asarray(poses, np.float32)
     s = _scans(name, poses)
