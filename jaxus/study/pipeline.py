@@ -349,7 +349,7 @@ def _lower_method(config: StudyConfig, method: str, models, variables, dk_params
                   keys, cache_key: str = "", devices=None) -> dict:
     """Trace and lower one method's closed-loop program (see :func:`_run_method`): a dict with
     ``lowered``, its sharded ``args``, ``how`` (exported program "hit" | "miss" | "off"), the
-    ``mesh``, ``R`` and ``trace_lower_s``."""
+    ``mesh`` and ``trace_lower_s``."""
     from jaxus import compile_cache, sharding
     from jaxus.study.loop import make_closed_loop
 
@@ -373,7 +373,7 @@ def _lower_method(config: StudyConfig, method: str, models, variables, dk_params
             raise
         how = "off"
         lowered = jax.jit(base).trace(*args).lower()
-    return {"lowered": lowered, "args": args, "how": how, "mesh": mesh, "R": keys.shape[2],
+    return {"lowered": lowered, "args": args, "how": how, "mesh": mesh,
             "trace_lower_s": time.perf_counter() - t0}
 
 
@@ -504,9 +504,10 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=
     def lower_or_gt(name):
         if name != GT:
             return lower(name)
-        return {"lowered": gt_fn.lower(phantoms, jax.ShapeDtypeStruct((n_poses,), jnp.int32),
-                                       jax.ShapeDtypeStruct((n_poses, 6), jnp.float32)),
-                "trace_lower_s": 0.0}
+        t0 = time.perf_counter()
+        lowered = gt_fn.lower(phantoms, jax.ShapeDtypeStruct((n_poses,), jnp.int32),
+                              jax.ShapeDtypeStruct((n_poses, 6), jnp.float32))
+        return {"lowered": lowered, "trace_lower_s": time.perf_counter() - t0}
 
     if compile_threads is None:  # XLA:CPU compiles on one thread: overlap them on a CPU
         compile_threads = (os.cpu_count() or 1) if jax.default_backend() == "cpu" else 1
