@@ -279,10 +279,13 @@ def test_mask_marks_a_dark_bladder_the_image_shows(lhs_scans):
         # the lumen is dark: most masked pixels are below a quarter of the display range
         dark = np.array([np.mean(s.image[i][s.mask[i] > 0] < 0.25) for i in shown])
         assert np.median(dark) > 0.7, (name, np.median(dark))
-        # the renderer's wall CNR and the ring CNR measured here agree in rank
+        # the renderer's wall CNR and the ring CNR measured here agree in rank (loosely: the
+        # renderer contrasts the lumen's core with the tissue beyond the partial-volume blend,
+        # this ring takes the whole mask against a ring that includes the blend; > 0.2 is 3 SE
+        # above no association for ~230 frames)
         wall = np.minimum(s.cnr_anterior, s.cnr_posterior)[shown]
         rank = lambda x: np.argsort(np.argsort(x))  # noqa: E731
-        assert np.corrcoef(rank(wall), rank(cnr))[0, 1] > 0.25, name
+        assert np.corrcoef(rank(wall), rank(cnr))[0, 1] > 0.2, name
 
 
 def test_uncoupled_frames_are_dark_with_empty_mask_and_grade_1():
@@ -312,10 +315,11 @@ def test_uncoupled_frames_are_dark_with_empty_mask_and_grade_1():
 # against a ring 58 % of whose pixels carry no echo (pixel CNR 0.13)
 @example(poses=[(0.03125, 0.0, 2.875, 0.0, 0.0625, 0.0), (0.0, 0.0, 4.0, 0.0, 0.0, 0.0)],
          name="P2")
-# a known defect (found by hypothesis, session 7; issue 15): a well-coupled pose at 10 N on P0
-# whose masked section is not darker than its echo-bearing surroundings (pixel CNR -0.006)
-@example(poses=[(0.001953125, -0.016200845872671177, 10.0, 0.0, 0.0, 0.0)], name="P0").xfail(
-    raises=AssertionError, reason="mask marks a section the image does not show dark (issue 15)")
+# found by hypothesis (session 7): a plane grazing the bladder on P0 at 10 N showed a 4-px grey
+# section no darker than its surroundings (pixel CNR -0.006), yet graded 2: the wall CNR was
+# measured against tissue 1-6 mm from the wall in 3-D, far from it in the image plane, and on 4
+# pixels without asking whether the darkness stands out of the speckle (now it is not shown)
+@example(poses=[(0.001953125, -0.016200845872671177, 10.0, 0.0, 0.0, 0.0)], name="P0")
 def test_mask_and_grade_agree_with_the_pixels_for_any_pose(poses, name):
     poses = np.asarray(poses, np.float32)
     s = _scans(name, poses)
@@ -446,9 +450,10 @@ def test_hqr_share_under_lhs_is_about_9pct(lhs_scans):
 
 def test_every_pose_parameter_matters(lhs_scans):
     # sweeping any one parameter across region A from the best sampled pose changes q; x, y and
-    # roll (what moves the section) lose the HQR on their own, and so do at least one of f_z
-    # (coupling, compression), pitch (centring, in-plane tilt) and yaw (section length) — which
-    # ones depends on the phantom: centring and tilt are modifiers of the grade, not vetoes
+    # roll (what moves the section) lose the HQR on their own, and at least one of f_z
+    # (coupling, compression), pitch (centring, in-plane tilt) and yaw (section length) takes
+    # 0.15 off q on its own — which one depends on the phantom, and it need not lose the HQR:
+    # centring and tilt are modifiers of the grade, not vetoes
     poses, scans = lhs_scans
     for name in NAMES:
         best = poses[int(np.argmax(scans[name].quality))]
@@ -462,7 +467,8 @@ def test_every_pose_parameter_matters(lhs_scans):
         assert scans[name].quality.max() > 0.8
         assert np.all(q.max(axis=1) - q.min(axis=1) > 0.03), (name, q.max(1) - q.min(1))
         assert np.all(q[[0, 1, 3]].min(axis=1) < 0.8), (name, q.min(axis=1))
-        assert np.sum(q.min(axis=1) < 0.8) >= 4, (name, q.min(axis=1))
+        best_q = scans[name].quality.max()
+        assert np.any(q[[2, 4, 5]].min(axis=1) < best_q - 0.15), (name, q.min(axis=1))
 
 
 def test_landscape_differs_between_phantoms(lhs_scans):

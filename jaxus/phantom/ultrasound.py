@@ -33,16 +33,18 @@ Ground truth (the paper's 5-level rubric, measured on what is imaged; ``docs/pha
 * imaged pixels: inside the fan, on a scan line with coupling >= 0.5, where tissue would show
   above the display floor and 6 dB above the noise; the mask is the lumen inside them (pixels
   whose elevation slice is >= 70 % urine).
-* the bladder *appears* when the masked area is >= ``A_APPEAR`` (30 mm²) and the better of its
-  two walls has a CNR >= 0.5; then grade >= 2, else grade 1, quality 0 and an empty mask (grade 1
-  exactly when the bladder does not appear).
+* the bladder *appears* when the masked area is >= ``A_APPEAR`` (30 mm²) and one of its two
+  walls shows, i.e. has a CNR >= 0.5 and a detectability >= 3 (its darkness stands out of the
+  speckle: Rose's criterion, :func:`_wall_contrast`); then grade >= 2, else grade 1, quality 0 and
+  an empty mask (grade 1 exactly when the bladder does not appear).
 * ``q = 0.2 + 0.8 · score`` when it appears, with
-  ``score = S(v; 0.4, 0.95) · S(a; 0.15, 0.7) · S(CNR_w; 0.5, 1.3) · S(s_b; 0.3, 0.6)
+  ``score = S(v; 0.4, 0.95) · S(a; 0.15, 0.7) · S(CNR_w; 0.5, 1.6) · S(s_b; 0.3, 0.6)
   · (1 − 0.35 (1 − m_c)) · (1 − 0.2 (1 − m_t))``:
   ``v`` = masked area / area of the bladder's section by the imaging plane (completeness:
   dropout, fan edges, depth), ``a`` = masked area / largest vertical central section (size),
   ``CNR_w`` = the smaller of the anterior and posterior wall contrast-to-noise ratios measured on
-  the image pixels (tissue band 1–6 mm outside the wall vs the lumen), ``s_b`` = wall sharpness
+  the image pixels (the lumen vs the imaged tissue 1–6 mm around it in the image plane, outside
+  the anterior and the posterior wall), ``s_b`` = wall sharpness
   (slice-thickness blur of walls oblique to the plane), and the modifiers ``m_c`` (centring,
   polar angle of the mask centroid) and ``m_t`` (in-plane tilt of the section's major axis).
   Grade = ``min(5, 1 + floor(5 q))``, so grade 5 ⇔ ``q >= 0.8``.
@@ -138,10 +140,12 @@ class Rendered(NamedTuple):
 # Rubric constants (module docstring, docs/phantom.md); tuned so that ≈ 9 % of region A is HQR.
 A_APPEAR = 3e-5  # m² (30 mm²): smallest imaged lumen area that "appears"
 CNR_APPEAR = 0.5  # and the better of its two walls must show at least this contrast
+DETECTABILITY_APPEAR = 3.0  # and its darkness must show above the speckle (_wall_contrast's d)
+SPECKLE_CELL_AREA = 4 * 3e-4 * 7e-4  # m²: (2 σ_axial) (2 σ_lateral) of the default PSF
 LUMEN_SHARE = 0.7  # a pixel is lumen where >= 70 % of the slice is urine (partial volume)
 Q_COMPLETE = (0.4, 0.95)
 Q_SIZE = (0.15, 0.7)
-Q_CNR = (0.5, 1.3)
+Q_CNR = (0.5, 1.6)
 Q_SHARPNESS = (0.3, 0.6)
 Q_SHARPNESS_GAIN = 3.0  # k in 1 / (1 + k |n · e_elev|)
 CENTRING_SIGMA, CENTRING_WEIGHT = 0.25, 0.35  # rad; score × (1 − w (1 − exp(−½ (θ_c/σ)²)))
@@ -149,7 +153,8 @@ TILT_SIGMA, TILT_WEIGHT = 0.4, 0.2
 LINE_COUPLED = 0.5  # a scan line with coupling >= this is imaged
 DISPLAY_FLOOR = 0.12  # tissue must display above this (of the [0, 1] range) to be imaged
 SNR_MIN_DB = 6.0  # and this far above the noise floor
-CNR_BAND = (1e-3, 6e-3)  # m: tissue band outside the wall used for the wall CNR
+CNR_BAND = 6e-3  # m: the wall CNR's tissue lies within this in-plane distance of the lumen
+CORE_SHARE = 0.95  # the CNR's lumen and tissue: >= 95 % urine, <= 5 % urine in the slice
 CNR_MIN_PIXELS = 3
 URINE_ATTENUATION = 0.02  # dB/cm/MHz
 URINE_ECHO = 0.015
@@ -274,6 +279,21 @@ def _z_overlap(z_from: jax.Array, z_to: jax.Array, lo, hi) -> jax.Array:
 
 
 
+def _radius_px(radius: float, dx_axial: float, dx_lateral: float) -> tuple[int, int]:
+    """A distance (m) in whole pixels along the (axial, lateral) axes, rounded (0 allowed)."""
+    return int(round(radius / dx_axial)), int(round(radius / dx_lateral))
+
+
+def _dilate(m: jax.Array, radius_px: tuple[int, int]) -> jax.Array:
+    """Binary dilation of (H, W) ``m`` by a ``(2 r_a + 1) × (2 r_l + 1)`` rectangle (outside the
+    image counts as False)."""
+    ra, rl = radius_px
+    if ra == 0 and rl == 0:
+        return m
+    return jax.lax.reduce_window(m.astype(jnp.float32), 0.0, jax.lax.max,
+                                 (2 * ra + 1, 2 * rl + 1), (1, 1), "SAME") > 0.5
+
+
 def _masked_stats(x: jax.Array, m: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Count, mean and variance of ``x`` over the boolean mask ``m`` (0 where empty)."""
     mf = m.astype(jnp.float32)
@@ -283,13 +303,29 @@ def _masked_stats(x: jax.Array, m: jax.Array) -> tuple[jax.Array, jax.Array, jax
     return n, mu, var
 
 
-def _cnr(img: jax.Array, tissue: jax.Array, lumen: jax.Array) -> jax.Array:
-    """``(μ_tissue − μ_lumen) / sqrt(σ²_tissue + σ²_lumen)`` on image pixels; 0 when either region
-    has fewer than ``CNR_MIN_PIXELS`` pixels (that wall is not imaged)."""
+def _wall_contrast(img: jax.Array, tissue: jax.Array, lumen: jax.Array,
+                   px_per_cell: float) -> tuple[jax.Array, jax.Array]:
+    """Contrast of the lumen against a tissue region on image pixels: the contrast-to-noise ratio
+
+        CNR = (μ_t − μ_l) / sqrt(σ_t² + σ_l²)
+
+    and its detectability, the two-sample statistic (Rose's criterion for a region of known extent)
+
+        d = (μ_t − μ_l) / (σ_t sqrt(1 / n_t + 1 / n_l)),   n = pixels / px_per_cell
+
+    with ``n`` the number of independent samples (speckle cells; a pixel is one sample when it is
+    coarser than a cell). A small dark patch may have a high CNR by chance; ``d`` says whether its
+    darkness shows above the speckle. Both are 0 when either region has fewer than
+    ``CNR_MIN_PIXELS`` pixels (that wall is not imaged)."""
     nt, mt, vt = _masked_stats(img, tissue)
     nl, ml, vl = _masked_stats(img, lumen)
+    ok = (nt >= CNR_MIN_PIXELS) & (nl >= CNR_MIN_PIXELS)
     c = (mt - ml) / jnp.sqrt(vt + vl + 1e-4)
-    return jnp.where((nt >= CNR_MIN_PIXELS) & (nl >= CNR_MIN_PIXELS), jnp.maximum(c, 0.0), 0.0)
+    # the speckle's spread from the tissue (the larger sample): a few lumen pixels can be
+    # uniform by chance, and a real lumen is uniform because it is clipped at black
+    d = (mt - ml) / jnp.sqrt((vt + 1e-4) * px_per_cell
+                             * (1 / jnp.maximum(nt, 1.0) + 1 / jnp.maximum(nl, 1.0)))
+    return jnp.where(ok, jnp.maximum(c, 0.0), 0.0), jnp.where(ok, jnp.maximum(d, 0.0), 0.0)
 
 
 def compressed_bladder(phantom: Phantom, state: ContactState) -> tuple[jax.Array, jax.Array]:
@@ -446,16 +482,22 @@ def render(
     in_fan = inside & fan
     dropout = jnp.sum(in_fan & (cpl < LINE_COUPLED)) / jnp.maximum(jnp.sum(in_fan), 1)
 
-    # Wall contrast on the image pixels: lumen vs the tissue band outside the anterior wall
-    # (facing the probe) and outside the posterior wall.
-    lumen = raw_mask & (dist < -CNR_BAND[0])
+    # Wall contrast on the image pixels, as a reader sees it: the lumen against the imaged tissue
+    # 1–6 mm around it *in the image plane* (not in 3-D: a plane grazing the bladder shows a grey,
+    # partial-volume section whose 3-D wall distance is small but whose in-plane surroundings are
+    # as grey as it), split into the band outside the anterior wall (facing the probe) and the
+    # posterior one.
+    near = _dilate(raw_mask, _radius_px(CNR_BAND, dx_ax, dx_lat))
+    lumen = raw_mask & (urine_share >= CORE_SHARE)  # clear of the wall's partial-volume blend
     lumen = jnp.where(jnp.sum(lumen) >= CNR_MIN_PIXELS, lumen, raw_mask)
-    band = imaged & ~inside & (dist > CNR_BAND[0]) & (dist < CNR_BAND[1])
+    band = imaged & near & (urine_share <= 1 - LUMEN_SHARE)
     facing = jnp.sum(normal * ray, -1)
-    cnr_a = _cnr(img, band & (facing < 0), lumen)
-    cnr_p = _cnr(img, band & (facing > 0), lumen)
+    px_per_cell = max(1.0, SPECKLE_CELL_AREA / px_area)
+    cnr_a, det_a = _wall_contrast(img, band & (facing < 0), lumen, px_per_cell)
+    cnr_p, det_p = _wall_contrast(img, band & (facing > 0), lumen, px_per_cell)
     cnr_w = jnp.minimum(cnr_a, cnr_p)
-    appears = (area >= A_APPEAR) & (jnp.maximum(cnr_a, cnr_p) >= CNR_APPEAR)
+    shows = lambda c, d: (c >= CNR_APPEAR) & (d >= DETECTABILITY_APPEAR)  # noqa: E731
+    appears = (area >= A_APPEAR) & (shows(cnr_a, det_a) | shows(cnr_p, det_p))
     mask = (raw_mask & appears).astype(jnp.float32)
 
     wall_band = imaged & (jnp.abs(dist) < 1.5e-3)
