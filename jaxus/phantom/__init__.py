@@ -7,7 +7,7 @@ returning :class:`ContactState`, :class:`ImagingConfig`, :func:`render`.
 
 # Bumped whenever the simulated world (images, ground truth, contact) changes, so cached study
 # stages built on an older world are not reused (jaxus.study.pipeline.stage_dirs hashes it).
-SIMULATOR_VERSION = "2-issue15-rubric"
+SIMULATOR_VERSION = "3-issue15-in-plane-wall-contrast"
 
 from jaxus.phantom.contact import ContactState, settle  # noqa: E402
 from jaxus.phantom.phantoms import PHANTOMS, Phantom, make_phantom, stack_phantoms  # noqa: E402
