@@ -273,6 +273,25 @@ def test_crash_and_resume_continues_with_the_same_proposals(tmp_path, online64):
                      save_images=False, status=lambda s: None)
 
 
+def test_interrupt_between_steps_is_logged_and_retracts(tmp_path, online64):
+    # a Ctrl-C (or SIGTERM, which `jaxus scan` turns into one) that lands after an observation is
+    # on disk and before the next move — here while the status line of step 3 is printed — is
+    # logged as the last line and retracts the probe, as one during a move does
+    def status(line):
+        if line.startswith("step  3/"):
+            raise KeyboardInterrupt("between steps")
+
+    with jax.enable_x64(True):
+        robot = hartmann_robot(online64)
+        with pytest.raises(KeyboardInterrupt, match="between steps"):
+            run_scan(robot, online64, info_scorer, tmp_path / "i", seed=5, save_images=False,
+                     status=status)
+    _, logged = runlog.read(tmp_path / "i" / "log.jsonl")
+    assert [r["type"] for r in logged] == ["obs"] * 3 + ["event"]
+    assert logged[-1]["kind"] == "KeyboardInterrupt" and logged[-1]["step"] == 3
+    assert robot.retracts == 1
+
+
 def test_dropped_frame_is_logged_and_kept_out_of_the_gp(tmp_path, online64):
     with jax.enable_x64(True):
         res = run_scan(hartmann_robot(online64, faults={2: "drop"}), online64, info_scorer, tmp_path / "c",

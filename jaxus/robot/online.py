@@ -237,55 +237,69 @@ def run_scan(robot, bo_: OnlineBO, scorer: Callable, out, *, seed: int = 0, resu
         (out / IMAGE_DIR).mkdir(parents=True, exist_ok=True)
     best = max((r for r in records if math.isfinite(_quality(r))), key=_quality, default=None)
     n_total = bo_.config.n_total
-    for step in range(len(records), n_total):
-        def event(err, step=step, pose=None):
-            runlog.append(log_path, {"type": "event", "kind": type(err).__name__, "step": step,
-                                     "pose_proposed": pose, "message": str(err), "time": time.time()})
 
-        pose = None
-        try:
-            t0 = time.perf_counter()
-            pose, state_next = bo_.propose(state)
-            t1 = time.perf_counter()
-            obs = robot.move(pose)
-            t2 = time.perf_counter()
-            quality = float(scorer(obs.image, obs)) if obs.image is not None else float("nan")
-            t3 = time.perf_counter()
-        except (Exception, KeyboardInterrupt) as err:
-            event(err, pose=pose)
+    def event(err, step, pose=None):
+        runlog.append(log_path, {"type": "event", "kind": type(err).__name__, "step": step,
+                                 "pose_proposed": pose, "message": str(err), "time": time.time()})
+        err._jaxus_logged = True  # noqa: SLF001 — the outer handler must not log it twice
+
+    try:
+        for step in range(len(records), n_total):
+            pose = None
+            try:
+                t0 = time.perf_counter()
+                pose, state_next = bo_.propose(state)
+                t1 = time.perf_counter()
+                obs = robot.move(pose)
+                t2 = time.perf_counter()
+                quality = float(scorer(obs.image, obs)) if obs.image is not None else float("nan")
+                t3 = time.perf_counter()
+            except (Exception, KeyboardInterrupt) as err:
+                event(err, step, pose=pose)
+                _retract_after(robot, err)
+                raise
+            # the image, the log line and the update are not interrupted halfway: a Ctrl-C or
+            # SIGTERM that arrives here takes effect once the observation is on disk
+            with _signals_deferred() as pending:
+                image_rel = None
+                if save_images and obs.image is not None:
+                    image_rel = f"{IMAGE_DIR}/{step:04d}.png"
+                    _write_image(out / image_rel, obs.image)
+                rec = {"type": "obs", "step": step,
+                       "phase": "design" if step < bo_.config.n_init else "bo",
+                       "pose_proposed": pose, "pose_sent": obs.pose_sent,
+                       "pose_achieved": obs.pose_achieved, "force": obs.force, "wrench": obs.wrench,
+                       "quality": quality, "image": image_rel, "t_command": obs.t_command,
+                       "t_observed": obs.t_observed, "info": obs.info,
+                       "ms": {"propose": 1e3 * (t1 - t0), "move": 1e3 * (t2 - t1),
+                              "score": 1e3 * (t3 - t2)}}
+                t4 = time.perf_counter()
+                runlog.append(log_path, rec)
+                state = bo_.update(state_next, obs.pose_sent, quality)
+                jax.block_until_ready(state.count)
+                t5 = time.perf_counter()
+                rec["ms"]["log+update"] = 1e3 * (t5 - t4)  # in memory only: the line is on disk
+                records.append(runlog.jsonable(rec))
+            rec = records[-1]
+            if pending:
+                err = KeyboardInterrupt(f"signal {pending[0]} after step {step}")
+                event(err, step + 1)
+                robot.retract()
+                raise err
+            if math.isfinite(quality) and (best is None or quality > _quality(best)):
+                best = rec
+            best_q = "–" if best is None else f"{_quality(best):.3f}"
+            status(f"step {step + 1:2d}/{n_total} q {quality:.3f} best {best_q} | "
+                   f"{_fmt_pose(obs.pose_sent)} | measured {obs.force:5.2f} N | propose "
+                   f"{1e3 * (t1 - t0):.0f} ms move {1e3 * (t2 - t1):.0f} ms score "
+                   f"{1e3 * (t3 - t2):.0f} ms")
+    except (Exception, KeyboardInterrupt) as err:
+        # a signal between two steps (after the deferred block, before the next move) or an error
+        # of the status line: logged and the probe retracted like one inside a step
+        if not getattr(err, "_jaxus_logged", False):
+            event(err, len(records))
             _retract_after(robot, err)
-            raise
-        # the image, the log line and the update are not interrupted halfway: a Ctrl-C or SIGTERM
-        # that arrives here takes effect once the observation is on disk
-        with _signals_deferred() as pending:
-            image_rel = None
-            if save_images and obs.image is not None:
-                image_rel = f"{IMAGE_DIR}/{step:04d}.png"
-                _write_image(out / image_rel, obs.image)
-            rec = {"type": "obs", "step": step, "phase": "design" if step < bo_.config.n_init else "bo",
-                   "pose_proposed": pose, "pose_sent": obs.pose_sent, "pose_achieved": obs.pose_achieved,
-                   "force": obs.force, "wrench": obs.wrench, "quality": quality, "image": image_rel,
-                   "t_command": obs.t_command, "t_observed": obs.t_observed, "info": obs.info,
-                   "ms": {"propose": 1e3 * (t1 - t0), "move": 1e3 * (t2 - t1), "score": 1e3 * (t3 - t2)}}
-            t4 = time.perf_counter()
-            runlog.append(log_path, rec)
-            state = bo_.update(state_next, obs.pose_sent, quality)
-            jax.block_until_ready(state.count)
-            t5 = time.perf_counter()
-        rec["ms"]["log+update"] = 1e3 * (t5 - t4)  # in memory only: the logged line is already on disk
-        rec = runlog.jsonable(rec)
-        records.append(rec)
-        if pending:
-            err = KeyboardInterrupt(f"signal {pending[0]} after step {step}")
-            event(err, step=step + 1)
-            robot.retract()
-            raise err
-        if math.isfinite(quality) and (best is None or quality > _quality(best)):
-            best = rec
-        best_q = "–" if best is None else f"{_quality(best):.3f}"
-        status(f"step {step + 1:2d}/{n_total} q {quality:.3f} best {best_q} | {_fmt_pose(obs.pose_sent)}"
-               f" | measured {obs.force:5.2f} N | propose {1e3 * (t1 - t0):.0f} ms move "
-               f"{1e3 * (t2 - t1):.0f} ms score {1e3 * (t3 - t2):.0f} ms")
+        raise
     robot.retract()
     report = write_report(out, records, best)
     return ScanResult(records=records, best=best, out=out, log=log_path, report=report,
