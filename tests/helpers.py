@@ -21,6 +21,7 @@ class FakeScan(NamedTuple):
     image: jax.Array
     force: jax.Array
     quality: jax.Array
+    grade: jax.Array
 
 
 def fake_scan(phantom, pose, config):
@@ -31,4 +32,6 @@ def fake_scan(phantom, pose, config):
     cx = 0.5 + 8.0 * pose[0] + pose[5]
     cy = 0.4 + 10.0 * phantom.layer_thickness + pose[4]
     img = jnp.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / 0.03) * (0.3 + pose[2] / 25.0)
-    return FakeScan(img.astype(jnp.float32), pose[2], jnp.clip(jnp.max(img) / 1.1, 0.0, 1.0))
+    q = jnp.clip(jnp.max(img) / 1.1, 0.0, 1.0)
+    return FakeScan(img.astype(jnp.float32), pose[2], q,
+                    jnp.minimum(5, 1 + jnp.floor(5 * q)).astype(jnp.int32))

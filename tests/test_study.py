@@ -142,6 +142,30 @@ def test_baseline_methods_and_ground_truth_feedback_equal_plain_runs(loop):
                                    rtol=1e-6)
 
 
+def test_loop_ground_truth_is_the_label_of_each_evaluated_pose(loop):
+    # with_ground_truth: the program also returns the simulator's label of every image it
+    # scanned, in the trace's pose order (design points, then the BO steps); it must equal a
+    # re-scan of the trace's poses, and the trace itself must not change
+    mc, ms = loop["models"]
+    study = make_closed_loop(SC, BOC, "rbf", mc, ms, expectation=True, scan_fn=fake_scan,
+                             with_ground_truth=True)
+    args = (loop["keys"], loop["phantoms"], loop["variables"], None)
+    tr, (gq, gg) = _compile(study, *args)(*args)
+    jax.tree.map(np.testing.assert_array_equal, tr, loop["trace"])
+    poses = np.asarray(tr.poses)  # (F, P, R, T, 6)
+    assert gq.shape == gg.shape == poses.shape[:-1]
+    rescan = jax.vmap(lambda ph, p: fake_scan(ph, p, SC))
+    for p_i, name in enumerate(NAMES):
+        mine = poses[:, p_i].reshape(-1, 6)
+        ph = jax.tree.map(lambda a, i=p_i, n=len(mine): jnp.broadcast_to(a[i], (n,) + a.shape[1:]),
+                          loop["phantoms"])
+        s = rescan(ph, jnp.asarray(mine))
+        np.testing.assert_allclose(np.asarray(gq)[:, p_i].reshape(-1), s.quality, rtol=1e-6,
+                                   atol=1e-7, err_msg=name)
+        np.testing.assert_array_equal(np.asarray(gg)[:, p_i].reshape(-1), s.grade)
+    assert len(np.unique(np.asarray(gq))) > 10  # not a constant: every pose has its own label
+
+
 def test_feedback_rows_must_match_the_keys(loop):
     mc, ms = loop["models"]
     study = make_closed_loop(SC, BOC, "rbf", mc, ms, scan_fn=fake_scan, feedbacks=("qs",))
@@ -427,7 +451,7 @@ def test_each_method_runs_once_across_studies(tmp_path, monkeypatch):
     # hold each method's own arrays in the study's order
     calls = []
 
-    def fake_run(config, method, models, variables, dk_params, phantoms, keys, gt_fn, log,
+    def fake_run(config, method, models, variables, dk_params, phantoms, keys, log,
                  cache_key="", program=None):
         calls.append(method)
         if program is not None:  # compiled ahead (CPU): the program of this very method
@@ -440,7 +464,7 @@ def test_each_method_runs_once_across_studies(tmp_path, monkeypatch):
                "best_so_far": np.maximum.accumulate(q, -1), "gt": q, "gt_grade": np.ones(q.shape),
                "n_nonfinite": np.zeros((F, P, R)), "n_ei_fallbacks": np.zeros((F, P, R)),
                "n_degenerate_fits": np.zeros((F, P, R))}
-        return out, {"compile_s": 1.0, "run_s": 1.0, "runs": F * P * R, "ground_truth_s": 0.5}
+        return out, {"compile_s": 1.0, "run_s": 1.0, "runs": F * P * R}
 
     monkeypatch.setattr(pipeline, "_run_method", fake_run)
     lowered = []
@@ -465,7 +489,7 @@ def test_each_method_runs_once_across_studies(tmp_path, monkeypatch):
     assert list(z["methods"]) == ["lhs", "rbf", "deep", "random"]
     for i, m in enumerate(z["methods"]):
         np.testing.assert_array_equal(z["q"][i], fake_run(more, m, *[None] * 4, np.zeros(
-            (2, 3, 3, 2)), None, None)[0]["q"])
+            (2, 3, 3, 2)), None)[0]["q"])
     timing = json.loads((d / "timing.json").read_text())
     assert timing["rbf"]["cached"] and "cached" not in timing["lhs"]
     # another budget is another cache entry

@@ -43,7 +43,8 @@ class StudyConfig:
       runs: BO runs per cell (paper: 5).
       n_steps, n_init, n_candidates, n_starts, ascent_steps, xi: ``BOConfig`` (paper: 50 steps,
         ξ = 0.1; the BoTorch-like methods use log-EI without margin whatever ``xi`` is).
-      gt_chunk: poses per block when re-scanning the trace poses for the ground truth.
+      gt_chunk: unused since session 8 (the ground truth comes out of each method's loop program);
+        kept so that configs that set it still load.
     """
 
     preset: str = "paper"

@@ -20,9 +20,10 @@ compiled once, not twice.
 
 The feedbacks: "qc" and "qs" are the trained estimators (never the ground truth), q forced to 0
 below the phantom's contact minimum (``qc_with_force``); "gt" is the simulator's own label of the
-image (an ablation: BO with a perfect estimator). The ground truth of every evaluated pose is
-recomputed afterwards by :func:`make_ground_truth` (the simulator is deterministic, so a re-scan
-sees exactly the image the loop saw).
+image (an ablation: BO with a perfect estimator). The ground truth of every evaluated pose comes
+out of the same program with ``with_ground_truth=True`` (the study's choice: the label of the very
+scan the estimator saw, and one simulator program fewer to compile), or from a re-scan of the
+trace's poses by :func:`make_ground_truth`.
 """
 
 from __future__ import annotations
@@ -93,12 +94,18 @@ def _over_cells(fn):
 
 def make_closed_loop(scan_config: ScanConfig, bo_config: bo.BOConfig, method: str, qc_model,
                      qs_model, expectation: bool = False, scan_fn=scan,
-                     feedbacks: tuple[str, ...] = FEEDBACKS[:2]):
+                     feedbacks: tuple[str, ...] = FEEDBACKS[:2], with_ground_truth: bool = False):
     """The study program for one method (see the module docstring for shapes); not yet jitted.
 
     ``bo_config``: the budget and maximiser sizes; ``bo.method_config(method, bo_config)`` adds
     the method's own settings. ``feedbacks``: the F rows, in order (static: row f is scored by
     its own estimator). ``scan_fn``: see :func:`make_objective`.
+
+    ``with_ground_truth``: the program returns ``(trace, (quality, grade))`` with the simulator's
+    label of every evaluated image, ``(F, P, R, n_init + n_steps)`` in the trace's pose order —
+    the scan the loop made anyway, so no second simulator program has to be compiled and run
+    (:func:`make_ground_truth` re-scans the poses afterwards instead). ``scan_fn`` must then
+    return ``quality`` and ``grade`` too.
     """
     if method not in bo.METHOD_NAMES:
         raise ValueError(f"method must be one of {bo.METHOD_NAMES}, got {method!r}")
@@ -139,7 +146,7 @@ def make_closed_loop(scan_config: ScanConfig, bo_config: bo.BOConfig, method: st
                     score(s.image[f].reshape((P * R,) + s.image.shape[3:])).reshape(P, R),
                     s.force[f], gate)
                 for f, score in enumerate(scores)])
-            return q.astype(dtype)
+            return q.astype(dtype), ((s.quality, s.grade) if with_ground_truth else None)
 
         n_init = bo_config.n_init
         states = over(lambda dk, k: bo.init(k, config(dk)))(dk_params, keys)
@@ -157,19 +164,22 @@ def make_closed_loop(scan_config: ScanConfig, bo_config: bo.BOConfig, method: st
                 lambda s: (design[:, :, :, jnp.minimum(i, n_init - 1)], s),
                 lambda s: over(lambda dk, s: bo.acquire(s, config(dk)))(dk_params, s),
                 states)
-            q = evaluate(poses)
-            return update(dk_params, states, poses, q), (poses, q, states.params)
+            q, truth = evaluate(poses)
+            return update(dk_params, states, poses, q), (poses, q, states.params, truth)
 
-        states, (poses, qs, params) = jax.lax.scan(step, states, jnp.arange(bo_config.n_total))
+        states, (poses, qs, params, truth) = jax.lax.scan(step, states,
+                                                          jnp.arange(bo_config.n_total))
         q0, qs, poses = qs[:n_init], qs[n_init:], poses[n_init:]
         params = jax.tree.map(lambda a: a[n_init:], params)  # the design steps fit nothing
 
         def steps_last(a):  # (T, F, P, R, ...) -> (F, P, R, T, ...)
             return jnp.moveaxis(a, 0, 3)
 
-        return over(lambda dk, s, d, q0, p, q, th: bo.finish(s, d, q0, p, q, th, config(dk)))(
+        trace = over(lambda dk, s, d, q0, p, q, th: bo.finish(s, d, q0, p, q, th, config(dk)))(
             dk_params, states, design, steps_last(q0), steps_last(poses), steps_last(qs),
             jax.tree.map(steps_last, params))
+        # the trace's poses are the design points, then the BO steps: the scan's order
+        return trace if truth is None else (trace, jax.tree.map(steps_last, truth))
 
     return study
 

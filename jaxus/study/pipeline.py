@@ -42,7 +42,7 @@ STAGE_FIELDS = {
     "dk": ("seed", "dk_hidden", "dk_max_epochs", "dk_patience", "feedbacks"),
     "bo": ("seed", "phantoms", "feedbacks", "methods", "runs", "n_steps", "n_init", "n_candidates",
            "n_starts", "ascent_steps", "xi", "qc_expectation", "settle", "settle_iterations",
-           "physics_steps", "timestep", "image_size", "gt_chunk"),
+           "physics_steps", "timestep", "image_size"),
     "report": ("preset",),
 }
 UPSTREAM = {"dataset": (), "iqe": ("dataset",), "dkdata": ("iqe",), "dk": ("dkdata",),
@@ -340,7 +340,6 @@ def method_dir(config: StudyConfig, out: Path, inputs: dict, method: str, n_dev:
     return Path(out) / METHOD_CACHE / f"{method}-{config_hash(d)}"
 
 
-GT = "ground-truth re-scan"  # compile_ahead's name of the ground-truth program
 _TRACE_FIELDS = ("poses", "q", "best_so_far", "gt", "gt_grade", "n_nonfinite", "n_ei_fallbacks",
                  "n_degenerate_fits")
 
@@ -358,7 +357,8 @@ def _lower_method(config: StudyConfig, method: str, models, variables, dk_params
     in_axes = (2, None, None, None)  # keys (F, P, R, 2) split over the devices; the rest whole
     base = sharding.shard_runs(
         make_closed_loop(scan_config(config), bo_config(config), method, mc, ms,
-                         config.qc_expectation, feedbacks=config.feedbacks),
+                         config.qc_expectation, feedbacks=config.feedbacks,
+                         with_ground_truth=True),
         mesh, in_axes, out_axis=2)
     args, _ = sharding.prepare((keys, phantoms, variables, dk_params), in_axes, mesh)
     if jax.process_count() > 1:
@@ -401,9 +401,10 @@ def compile_ahead(lower: Callable[[str], dict], names: list[str], workers: int) 
 
 
 def _run_method(config: StudyConfig, method: str, models, variables, dk_params, phantoms, keys,
-                gt_fn, log: Callable, cache_key: str = "", devices=None,
+                log: Callable, cache_key: str = "", devices=None,
                 program: Callable[[], dict] | None = None) -> tuple[dict, dict]:
-    """One method's closed-loop runs (one compiled program) and the ground truth of every pose:
+    """One method's closed-loop runs (one compiled program) and the ground truth of every pose
+    (the simulator's label of each evaluated image, from the same program):
     ``({field: (F, P, R, ...) array}, timing)``.
 
     The run axis R is sharded over ``devices`` (``jaxus.sharding.run_mesh``: default every device
@@ -425,9 +426,9 @@ def _run_method(config: StudyConfig, method: str, models, variables, dk_params, 
     wait_s = time.perf_counter() - t_wait
     args, how, mesh = prep["args"], prep["how"], prep["mesh"]
     t2 = time.perf_counter()
-    tr = jax.block_until_ready(prep["compiled"](*args))
+    tr, (gq, gg) = jax.block_until_ready(prep["compiled"](*args))
     t3 = time.perf_counter()
-    tr = sharding.cut_runs(sharding.to_host(tr), 2, R)
+    tr, gq, gg = sharding.cut_runs(sharding.to_host((tr, gq, gg)), 2, R)
     n_dev = mesh.devices.size
     # compiled ahead on threads, the cache counters of overlapping compiles mix: then the
     # outcome is the stage's so far (a hit means at least one of them hit)
@@ -442,19 +443,14 @@ def _run_method(config: StudyConfig, method: str, models, variables, dk_params, 
         f"{F * P * R} runs × {config.n_steps} steps in {t3 - t2:.1f} s"
         + (f" on {n_dev} devices" if n_dev > 1 else ""))
     poses = np.asarray(tr.poses)  # (F, P, R, T, 6)
-    ph_idx = np.broadcast_to(np.arange(P)[None, :, None, None], poses.shape[:-1])
-    gq, gg = gt_fn(phantoms, jnp.asarray(ph_idx.reshape(-1), jnp.int32),
-                   jnp.asarray(poses.reshape(-1, 6)))
-    t4 = time.perf_counter()
     out = {"poses": poses, "q": np.asarray(tr.qualities), "best_so_far": np.asarray(tr.best_so_far),
-           "gt": np.asarray(gq).reshape(poses.shape[:-1]),
-           "gt_grade": np.asarray(gg).reshape(poses.shape[:-1]),
+           "gt": np.asarray(gq), "gt_grade": np.asarray(gg),
            "n_nonfinite": np.asarray(tr.n_nonfinite), "n_ei_fallbacks": np.asarray(tr.n_ei_fallbacks),
            "n_degenerate_fits": np.asarray(tr.n_degenerate_fits)}
     timing = {"compile_s": compile_s, "trace_lower_s": prep["trace_lower_s"],
               "xla_compile_s": prep["xla_compile_s"], "compile_cache": cache,
               "exported_program": how, "run_s": t3 - t2, "runs": F * P * R, "devices": n_dev,
-              "padded_runs": F * P * args[0].shape[2], "ground_truth_s": t4 - t3}
+              "padded_runs": F * P * args[0].shape[2]}
     if program is not None:
         timing["compile_wait_s"] = wait_s
     return out, timing
@@ -475,7 +471,6 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=
 
     from jaxus import bo, deep_kernel
     from jaxus.phantom import PHANTOMS, stack_phantoms
-    from jaxus.study.loop import make_ground_truth
 
     mc, ms, variables = _load_iqes(inputs["iqe"])
     dk_params = None
@@ -486,7 +481,6 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=
     F, P, R = len(config.feedbacks), len(config.phantoms), config.runs
     # common random numbers: the same run keys (so the same initial design) for every method
     keys = jax.random.split(_key(config, "bo"), F * P * R).reshape(F, P, R, -1)
-    gt_fn = make_ground_truth(scan_config(config), chunk=config.gt_chunk)
     results, timing = {}, {}
     writer = jax.process_index() == 0
     dirs = {m: method_dir(config, d.parent, inputs, m, n_devices(devices)) for m in config.methods}
@@ -498,31 +492,11 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=
                              dk_params if method in bo.DEEP_KERNELS else None, phantoms, keys,
                              cache_key=dirs[method].name, **dev_kw)
 
-    T = config.n_init + config.n_steps
-    n_poses = F * P * R * T  # every method's trace poses, re-scanned for the ground truth
-
-    def lower_or_gt(name):
-        if name != GT:
-            return lower(name)
-        t0 = time.perf_counter()
-        lowered = gt_fn.lower(phantoms, jax.ShapeDtypeStruct((n_poses,), jnp.int32),
-                              jax.ShapeDtypeStruct((n_poses, 6), jnp.float32))
-        return {"lowered": lowered, "trace_lower_s": time.perf_counter() - t0}
-
     if compile_threads is None:  # XLA:CPU compiles on one thread: overlap them on a CPU
         compile_threads = (os.cpu_count() or 1) if jax.default_backend() == "cpu" else 1
     t_compile = time.perf_counter()
-    # the ground-truth re-scan's program too, needed right after the first method's run
-    names = [*todo[:1], GT, *todo[1:]] if todo else []
-    ahead = (compile_ahead(lower_or_gt, names, min(compile_threads, len(names)))
-             if compile_threads > 1 and todo else {})
-    if GT in ahead:
-        gt_compiled, gt_jit = ahead.pop(GT), gt_fn
-
-        def gt_fn(phantoms, index, poses):  # noqa: F811 - the same program, compiled ahead
-            if poses.dtype != jnp.float32 or index.dtype != jnp.int32:  # not what was compiled
-                return gt_jit(phantoms, index, poses)
-            return gt_compiled.result()["compiled"](phantoms, index, poses)
+    ahead = (compile_ahead(lower, todo, min(compile_threads, len(todo)))
+             if compile_threads > 1 and len(todo) > 1 else {})
     for method in tqdm(config.methods, desc="bo", unit="method", disable=not writer):
         md = dirs[method]
         if method not in todo:
@@ -533,7 +507,7 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=
             continue
         results[method], timing[method] = _run_method(
             config, method, (mc, ms), variables,
-            dk_params if method in bo.DEEP_KERNELS else None, phantoms, keys, gt_fn, log,
+            dk_params if method in bo.DEEP_KERNELS else None, phantoms, keys, log,
             cache_key=md.name, **dev_kw,
             **({"program": ahead[method].result} if method in ahead else {}))
         if not writer:
@@ -544,12 +518,10 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=
         (md / "DONE").write_text(json.dumps({"machine": _machine()}))
     if not writer:
         return
-    timing["ground_truth_s"] = sum(t["ground_truth_s"] for t in timing.values()
-                                   if not t.get("cached"))
     if ahead:  # what a user waits for the compiles, overlapped on threads
-        done = [f.result() for f in (*ahead.values(), gt_compiled)]
-        timing["compile_ahead"] = {"threads": min(compile_threads, len(names)),
-                                   "programs": names,
+        done = [f.result() for f in ahead.values()]
+        timing["compile_ahead"] = {"threads": min(compile_threads, len(todo)),
+                                   "programs": todo,
                                    "sum_compile_s": sum(p["trace_lower_s"] + p["xla_compile_s"]
                                                         for p in done),
                                    "compile_wall_s": max(p["compiled_at"] for p in done) - t_compile}
