@@ -320,16 +320,22 @@ def _equilibrium(model, data, q_surface, f_z, iterations):
         d = mjx.forward(model, data.replace(qpos=data.qpos.at[0].set(q)))
         return f_z + d.qfrc_constraint[0]
 
-    def illinois(_, c):
+    deep = q_surface + EQUILIBRIUM_BRACKET
+
+    def illinois(i, c):
+        # step 0 only evaluates the deep end, g(deep): inside the loop, so the program holds one
+        # copy of MJX's forward pass instead of two (the biggest part of the simulator's compile)
         a, g_a, b, g_b = c
+        first = i == 0
         den = g_b - g_a
         q = jnp.where(den != 0, b - g_b * (b - a) / jnp.where(den != 0, den, 1.0), b)
+        q = jnp.where(first, deep, q)
         g_q = net(q)
         crossed = g_q * g_b < 0  # the root lies between b and q: b becomes the kept end
-        a, g_a = jnp.where(crossed, b, a), jnp.where(crossed, g_b, 0.5 * g_a)
+        a = jnp.where(first, a, jnp.where(crossed, b, a))
+        g_a = jnp.where(first, g_a, jnp.where(crossed, g_b, 0.5 * g_a))
         return a, g_a, q, g_q
 
-    deep = q_surface + EQUILIBRIUM_BRACKET
-    start = (q_surface, f_z, deep, net(deep))
-    _, _, q, g_q = jax.lax.fori_loop(0, iterations, illinois, start)
+    start = (q_surface, f_z, deep, f_z)  # (b, g_b) = (deep, g(deep)) after step 0
+    _, _, q, g_q = jax.lax.fori_loop(0, iterations + 1, illinois, start)
     return q, f_z - g_q
