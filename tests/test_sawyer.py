@@ -552,11 +552,19 @@ def test_ctrl_c_during_a_move_retracts_and_raises(robot, node):
     _fresh_start(robot)
     robot.move([0.0, 0.0, 8.0, 0.0, 0.0, 0.0])
     t0 = time.time()
-    timer = threading.Timer(0.25, os.kill, (os.getpid(), signal.SIGINT))
+    # Ctrl-C as a terminal sends it, to the main thread (os.kill lets the kernel pick any thread
+    # of this process, and a ROS thread that takes it does not wake the main thread's wait), with
+    # Python's default handler whatever the test runner installed (CI once saw it not raise)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    timer = threading.Timer(0.25, signal.pthread_kill, (threading.main_thread().ident,
+                                                        signal.SIGINT))
     timer.start()
-    with pytest.raises(KeyboardInterrupt):  # GatedRobot.move retracts, then re-raises it
-        robot.move([-0.02, 0.0, 12.0, 0.0, 0.1, -0.2])  # lift + approach + descent: > 1 s
-    timer.join()
+    try:
+        with pytest.raises(KeyboardInterrupt):  # GatedRobot.move retracts, then re-raises it
+            robot.move([-0.02, 0.0, 12.0, 0.0, 0.1, -0.2])  # lift + approach + descent: > 1 s
+    finally:
+        timer.join()
+        signal.signal(signal.SIGINT, previous)
     time.sleep(0.3)
     ic = node.records(t0, "interaction")
     assert ic and not ic[-1]["active"]
