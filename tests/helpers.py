@@ -6,6 +6,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxus.phantom import grade_of
+
 
 def assert_allclose(actual, desired, rtol=None, atol=None, dtype=None):
     actual = np.asarray(actual)
@@ -33,5 +35,4 @@ def fake_scan(phantom, pose, config):
     cy = 0.4 + 10.0 * phantom.layer_thickness + pose[4]
     img = jnp.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / 0.03) * (0.3 + pose[2] / 25.0)
     q = jnp.clip(jnp.max(img) / 1.1, 0.0, 1.0)
-    return FakeScan(img.astype(jnp.float32), pose[2], q,
-                    jnp.minimum(5, 1 + jnp.floor(5 * q)).astype(jnp.int32))
+    return FakeScan(img.astype(jnp.float32), pose[2], q, grade_of(q, jnp.bool_(True)))

@@ -43,8 +43,8 @@ Ground truth (the paper's 5-level rubric, measured on what is imaged; ``docs/pha
   ``v`` = masked area / area of the bladder's section by the imaging plane (completeness:
   dropout, fan edges, depth), ``a`` = masked area / largest vertical central section (size),
   ``CNR_w`` = the smaller of the anterior and posterior wall contrast-to-noise ratios measured on
-  the image pixels (the lumen vs the imaged tissue 1–6 mm around it in the image plane, outside
-  the anterior and the posterior wall), ``s_b`` = wall sharpness
+  the image pixels (the lumen's core vs the imaged tissue within 6 mm of it in the image plane,
+  outside the anterior and the posterior wall), ``s_b`` = wall sharpness
   (slice-thickness blur of walls oblique to the plane), and the modifiers ``m_c`` (centring,
   polar angle of the mask centroid) and ``m_t`` (in-plane tilt of the section's major axis).
   Grade = ``min(5, 1 + floor(5 q))``, so grade 5 ⇔ ``q >= 0.8``.
@@ -141,7 +141,6 @@ class Rendered(NamedTuple):
 A_APPEAR = 3e-5  # m² (30 mm²): smallest imaged lumen area that "appears"
 CNR_APPEAR = 0.5  # and the better of its two walls must show at least this contrast
 DETECTABILITY_APPEAR = 3.0  # and its darkness must show above the speckle (_wall_contrast's d)
-SPECKLE_CELL_AREA = 4 * 3e-4 * 7e-4  # m²: (2 σ_axial) (2 σ_lateral) of the default PSF
 LUMEN_SHARE = 0.7  # a pixel is lumen where >= 70 % of the slice is urine (partial volume)
 Q_COMPLETE = (0.4, 0.95)
 Q_SIZE = (0.15, 0.7)
@@ -154,7 +153,7 @@ LINE_COUPLED = 0.5  # a scan line with coupling >= this is imaged
 DISPLAY_FLOOR = 0.12  # tissue must display above this (of the [0, 1] range) to be imaged
 SNR_MIN_DB = 6.0  # and this far above the noise floor
 CNR_BAND = 6e-3  # m: the wall CNR's tissue lies within this in-plane distance of the lumen
-CORE_SHARE = 0.95  # the CNR's lumen and tissue: >= 95 % urine, <= 5 % urine in the slice
+CORE_SHARE = 0.95  # the CNR's lumen: >= 95 % urine in the slice (its tissue: <= 1 - LUMEN_SHARE)
 CNR_MIN_PIXELS = 3
 URINE_ATTENUATION = 0.02  # dB/cm/MHz
 URINE_ECHO = 0.015
@@ -483,7 +482,7 @@ def render(
     dropout = jnp.sum(in_fan & (cpl < LINE_COUPLED)) / jnp.maximum(jnp.sum(in_fan), 1)
 
     # Wall contrast on the image pixels, as a reader sees it: the lumen against the imaged tissue
-    # 1–6 mm around it *in the image plane* (not in 3-D: a plane grazing the bladder shows a grey,
+    # within 6 mm of it *in the image plane* (not in 3-D: a plane grazing the bladder shows a grey,
     # partial-volume section whose 3-D wall distance is small but whose in-plane surroundings are
     # as grey as it), split into the band outside the anterior wall (facing the probe) and the
     # posterior one.
@@ -492,7 +491,8 @@ def render(
     lumen = jnp.where(jnp.sum(lumen) >= CNR_MIN_PIXELS, lumen, raw_mask)
     band = imaged & near & (urine_share <= 1 - LUMEN_SHARE)
     facing = jnp.sum(normal * ray, -1)
-    px_per_cell = max(1.0, SPECKLE_CELL_AREA / px_area)
+    cell_area = 4 * config.psf_axial * config.psf_lateral  # (2 σ_axial)(2 σ_lateral): a speckle cell
+    px_per_cell = max(1.0, cell_area / px_area)
     cnr_a, det_a = _wall_contrast(img, band & (facing < 0), lumen, px_per_cell)
     cnr_p, det_p = _wall_contrast(img, band & (facing > 0), lumen, px_per_cell)
     cnr_w = jnp.minimum(cnr_a, cnr_p)

@@ -1,0 +1,79 @@
+#!/usr/bin/env bash
+# The parts of the device jobs (gpu_s8.sh, gpu_s8a.sh), sourced, not run: `source gpu_parts.sh OUT`
+# makes OUT/{A,B,C,D}, writes OUT/machine.txt and defines one function per part, each writing its
+# JSON and log under OUT and a line to OUT/timeline.txt as it finishes.
+#   part_a1 [REPEATS]  10 000 GP-EI runs x 50 steps (bench_botorch.py --parts jaxus --sizes 10000),
+#                      cold compile apart from the run, with the quality reached (issue 12)
+#   part_a2            the paper-size closed loop at 10 002 runs with its peak device memory, else
+#                      3 000, else 2 004 (issue 12)
+#   part_b             the paper study, --preset paper --runs 100 (issue 15)
+#   part_c             Tables I/II to convergence, 3 folds (gpu_iqe_converge.sh; issue 15)
+#   part_d1            the paper-size closed loop (60 DK runs) cold, then warm from the exported
+#                      program + XLA cache, each in a fresh process (issue 14)
+#   part_d2            part_d1's cold compile with XLA's GPU autotuner off (issue 14)
+out=${1:?output dir}
+mkdir -p "$out"/{A,B,C,D}
+export PYTHONPATH=${PYTHONPATH:-/tmp/site:$PWD} PYTHONUNBUFFERED=1
+E=experiments
+quiet() { tr '\r' '\n' | grep --line-buffered -v '/s\]$\|s/[a-z]*\]$\|warp'; }
+t0=$(date +%s)
+stamp() { echo "[$(( $(date +%s) - t0 )) s] $*" | tee -a "$out/timeline.txt"; }
+{ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv; lscpu | grep -E "Model name|^CPU\(s\)"
+  python -c "import jax, flax; print('jax', jax.__version__, 'flax', flax.__version__, jax.devices())"; } > "$out/machine.txt" 2>&1
+
+part_a1() {
+  stamp "A1 start"
+  timeout 300 python $E/bench_botorch.py --parts jaxus --steps 50 --sizes 10000 --repeats "${1:-1}" \
+    --out "$out/A/jaxus_10000.json" 2>&1 | quiet | tail -30 > "$out/A/jaxus_10000.log"
+  stamp "A1 rc=${PIPESTATUS[0]}"
+}
+
+part_a2() {
+  local r rc
+  for r in 1667 500 334; do
+    timeout 420 python $E/bench_closed_loop.py --runs $r --kernel deep --repeats 1 --no-compile-cache \
+      --out "$out/A/closed_loop_$((6 * r)).json" 2>&1 | quiet | tail -30 > "$out/A/closed_loop_$((6 * r)).log"
+    rc=${PIPESTATUS[0]}
+    stamp "A2 runs=$((6 * r)) rc=$rc"
+    [ "$rc" = 0 ] && break
+  done
+}
+
+part_b() {
+  local study=/tmp/study name=paper s=$SECONDS rc bo
+  mkdir -p "$out/B/$name"
+  STUDY_DIR=$study python -m jaxus.cli study --out $study --no-png --preset paper --runs 100 2>&1 \
+    | quiet > "$out/B/$name/study.log"
+  rc=${PIPESTATUS[0]}
+  echo "rc=$rc wall $(( SECONDS - s )) s" >> "$out/B/$name/study.log"
+  cp $study/*.json $study/*.md $study/*.csv $study/*.png "$out/B/$name/" 2>/dev/null
+  bo=$(python -c "import json; print(json.load(open('$study/stages.json'))['bo']['dir'])" 2>/dev/null) \
+    && cp "$bo/timing.json" "$bo/traces.npz" "$out/B/$name/"
+  if [ "$rc" = 0 ]; then
+    cp $study/dk-*/curves.npz "$out/B/" 2>/dev/null
+    for q in qc qs; do cp $study/iqe-*/$q/meta.json "$out/B/iqe_${q}_meta.json" 2>/dev/null; done
+  fi
+  ls -la $study/*/ > "$out/B/tree.txt" 2>&1
+  stamp "B $name rc=$rc"
+}
+
+part_c() {
+  stamp "C start"
+  XLA_PYTHON_CLIENT_PREALLOCATE=false IQE_EPOCHS=20 IQE_PATIENCE=5 IQE_CLS_MIN_EPOCHS=8 IQE_UNET_MIN_EPOCHS=6 IQE_CLS_TIMEOUT=450 \
+    IQE_CLS_CONFIGS=ssop,bilinear IQE_UNET_CONFIGS=djb,dc \
+    bash $E/gpu_iqe_converge.sh "$out/C" 3 720 > "$out/C/run.log" 2>&1
+  stamp "C rc=$?"
+}
+
+part_d1() {
+  timeout 300 python $E/bench_closed_loop.py --runs 10 --kernel deep --repeats 2 --cold-warm \
+    --out "$out/D/closed_loop_coldwarm.json" 2>&1 | quiet | tail -20 > "$out/D/coldwarm.log"
+  stamp "D1 rc=${PIPESTATUS[0]}"
+}
+
+part_d2() {
+  XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=0" timeout 200 python $E/bench_closed_loop.py \
+    --runs 10 --kernel deep --repeats 2 --no-compile-cache --out "$out/D/closed_loop_autotune0.json" \
+    2>&1 | quiet | tail -20 > "$out/D/autotune0.log"
+  stamp "D2 rc=${PIPESTATUS[0]}"
+}
