@@ -11,6 +11,8 @@
 #   part_d1            the paper-size closed loop (60 DK runs) cold, then warm from the exported
 #                      program + XLA cache, each in a fresh process (issue 14)
 #   part_d2            part_d1's cold compile with XLA's GPU autotuner off (issue 14)
+#   part_e             the baselines study on part_b's cached stages, --preset baselines --runs 100
+#                      (issue 11; run after part_b, in the same study directory)
 out=${1:?output dir}
 mkdir -p "$out"/{A,B,C,D}
 export PYTHONPATH=${PYTHONPATH:-/tmp/site:$PWD} PYTHONUNBUFFERED=1
@@ -39,11 +41,10 @@ part_a2() {
   done
 }
 
-part_b() {
-  local study=/tmp/study name=paper s=$SECONDS rc bo
+study_into() {  # NAME ARGS...: one `jaxus study` into /tmp/study, its outputs copied to OUT/B/NAME
+  local study=/tmp/study name=$1 s=$SECONDS rc bo; shift
   mkdir -p "$out/B/$name"
-  STUDY_DIR=$study python -m jaxus.cli study --out $study --no-png --preset paper --runs 100 2>&1 \
-    | quiet > "$out/B/$name/study.log"
+  python -m jaxus.cli study --out $study --no-png "$@" 2>&1 | quiet > "$out/B/$name/study.log"
   rc=${PIPESTATUS[0]}
   echo "rc=$rc wall $(( SECONDS - s )) s" >> "$out/B/$name/study.log"
   cp $study/*.json $study/*.md $study/*.csv $study/*.png "$out/B/$name/" 2>/dev/null
@@ -55,7 +56,12 @@ part_b() {
   fi
   ls -la $study/*/ > "$out/B/tree.txt" 2>&1
   stamp "B $name rc=$rc"
+  return "$rc"
 }
+
+part_b() { study_into paper --preset paper --runs 100; }
+
+part_e() { study_into baselines --preset baselines --runs 100; }
 
 part_c() {
   stamp "C start"
