@@ -29,6 +29,8 @@ trace's poses by :func:`make_ground_truth`.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -37,7 +39,8 @@ from jaxus import bo, space
 from jaxus.iqe_flax.score import qc_apply, qc_with_force, qs_apply
 from jaxus.phantom import ScanConfig, scan
 
-__all__ = ["FEEDBACKS", "make_objective", "make_closed_loop", "make_ground_truth"]
+__all__ = ["FEEDBACKS", "LoopParts", "make_objective", "make_evaluate", "make_loop_parts", "run_parts",
+           "make_closed_loop", "make_ground_truth"]
 
 FEEDBACKS = ("qc", "qs", "gt")  # "gt": the simulator's label (no estimator)
 
@@ -92,6 +95,163 @@ def _over_cells(fn):
     return cells
 
 
+class LoopParts(NamedTuple):
+    """The closed loop cut into the programs a host loop calls (each pure; jit or shard it).
+
+    Shapes as in the module docstring (leaves (F, P, R, ...)); ``dk`` is the φ_D parameters (F,
+    ...) of a Deep Kernel method, else None; ``states`` a vmapped :class:`jaxus.bo.BOState`.
+
+    Attributes:
+      init: ``(keys, dk) -> (states, design, design_steps)``: design (F, P, R, n_init, d) in SI
+        units, and the same as a list of n_init (F, P, R, d) poses, one per design step.
+      acquire: ``(states, dk) -> (poses (F, P, R, d), states)``: every run's next pose.
+      evaluate: ``(poses, phantoms, variables) -> (q (F, P, R), truth)``: scan every pose, score
+        row f with feedback f's estimator; ``truth`` the simulator's ``(quality, grade)`` with
+        ``with_ground_truth``, else None. It does not depend on the method: one compiled
+        evaluate serves every method of a study.
+      update: ``(states, poses, q, dk) -> states``: append the evaluations.
+      finish: ``(states, design, q0, poses, qs, params, truths, dk) -> trace`` or ``(trace,
+        truth)``: ``q0`` the n_init design qualities, ``poses``/``qs``/``params`` the BO steps'
+        (one entry per step: lists, or leaves with the step axis first), ``truths`` every
+        evaluation's (None without ground truth); returns what :func:`make_closed_loop`'s
+        program returns.
+    """
+
+    init: Callable
+    acquire: Callable
+    evaluate: Callable
+    update: Callable
+    finish: Callable
+
+
+def _check_names(method: str, feedbacks: tuple[str, ...]) -> None:
+    if method not in bo.METHOD_NAMES:
+        raise ValueError(f"method must be one of {bo.METHOD_NAMES}, got {method!r}")
+    if unknown := sorted(set(feedbacks) - set(FEEDBACKS)):
+        raise ValueError(f"feedback must be one of {FEEDBACKS}, got {unknown}")
+
+
+def make_evaluate(scan_config: ScanConfig, qc_model, qs_model, expectation: bool = False,
+                  scan_fn=scan, feedbacks: tuple[str, ...] = FEEDBACKS[:2],
+                  with_ground_truth: bool = False, dtype="float32"):
+    """:attr:`LoopParts.evaluate`: ``(poses (F, P, R, d), phantoms (P,), variables) -> (q (F, P,
+    R), truth)``, q in ``dtype`` (the BO's). Arguments as in :func:`make_closed_loop`."""
+    if unknown := sorted(set(feedbacks) - set(FEEDBACKS)):
+        raise ValueError(f"feedback must be one of {FEEDBACKS}, got {unknown}")
+    dtype = jnp.dtype(dtype)
+    # (P,) phantoms × (P, F·R) poses: two vmap levels, not three (each level re-batches the
+    # whole simulator, the biggest traced function); the phantom-only work stays per phantom
+    scan_cells = jax.vmap(jax.vmap(scan_fn, in_axes=(None, 0, None)), in_axes=(0, 0, None))
+
+    def evaluate(poses, phantoms, variables):
+        F, P, R = poses.shape[:3]
+        if F != len(feedbacks):
+            raise ValueError(f"poses need a leading axis of {len(feedbacks)} (one row per "
+                             f"feedback {feedbacks}); got {poses.shape}")
+        scores = [None if fb == "gt" else
+                  jax.vmap(_score(fb, qc_model, qs_model, variables, expectation))
+                  for fb in feedbacks]
+        by_phantom = jnp.moveaxis(poses, 1, 0).reshape(P, F * R, -1)
+        s = scan_cells(phantoms, by_phantom, scan_config)
+        s = jax.tree.map(lambda a: jnp.moveaxis(a.reshape((P, F, R) + a.shape[2:]), 0, 1), s)
+        gate = phantoms.min_force[:, None]
+        q = jnp.stack([
+            s.quality[f] if score is None else qc_with_force(
+                score(s.image[f].reshape((P * R,) + s.image.shape[3:])).reshape(P, R),
+                s.force[f], gate)
+            for f, score in enumerate(scores)])
+        return q.astype(dtype), ((s.quality, s.grade) if with_ground_truth else None)
+
+    return evaluate
+
+
+def _steps_last(a):  # (T, F, P, R, ...) -> (F, P, R, T, ...)
+    return jnp.moveaxis(a, 0, 3)
+
+
+def _stacked(steps):
+    """A list of per-step pytrees (or one pytree with the step axis first) -> leaves (T, ...)."""
+    if isinstance(steps, list):
+        return jax.tree.map(lambda *a: jnp.stack(a), *steps)
+    return steps
+
+
+def make_loop_parts(scan_config: ScanConfig, bo_config: bo.BOConfig, method: str, qc_model,
+                    qs_model, expectation: bool = False, scan_fn=scan,
+                    feedbacks: tuple[str, ...] = FEEDBACKS[:2],
+                    with_ground_truth: bool = False) -> LoopParts:
+    """The :class:`LoopParts` of one method (arguments as in :func:`make_closed_loop`).
+
+    :func:`make_closed_loop` scans them in one program; :func:`run_parts` calls them from a host
+    loop, where each part is compiled on its own, so a study compiles the simulator and the
+    estimators (``evaluate``, the biggest part) once for all of its methods."""
+    _check_names(method, feedbacks)
+    deep = method in bo.DEEP_KERNELS
+    base = dataclasses.replace(bo_config, deep_kernel_params=None)
+    plain = bo.method_config(method, base) if not deep else None
+    dtype = jnp.dtype(bo_config.dtype)
+    F, n_init = len(feedbacks), bo_config.n_init
+
+    def config(dk):
+        return bo.method_config(method, base, deep_kernel_params=dk) if deep else plain
+
+    def over(fn):  # fn(dk, *args) over (F, P, R); φ_D only for the Deep Kernel methods
+        cells = _over_cells(fn)
+        return lambda dk, *args: cells(dk if deep else None, *args)
+
+    def init(keys, dk):
+        if keys.shape[0] != F or (deep and any(
+                leaf.shape[0] != F for leaf in jax.tree.leaves(dk))):
+            raise ValueError(f"keys and dk_params need a leading axis of {F} (one row per feedback "
+                             f"{feedbacks}); got keys {keys.shape}")
+        states = over(lambda dk, k: bo.init(k, config(dk)))(dk, keys)
+        design = space.from_unit(states.design, bo_config.box).astype(dtype)  # (F, P, R, n_init, d)
+        return states, design, [design[:, :, :, i] for i in range(n_init)]
+
+    def acquire(states, dk):
+        return over(lambda dk, s: bo.acquire(s, config(dk)))(dk, states)
+
+    def update(states, poses, q, dk):
+        return over(lambda dk, s, p, q: bo.update(s, p, q, config(dk)))(dk, states, poses, q)
+
+    def finish(states, design, q0, poses, qs, params, truths, dk):
+        q0, poses, qs, params = (jax.tree.map(_steps_last, _stacked(a))
+                                 for a in (q0, poses, qs, params))
+        trace = over(lambda dk, s, d, q0, p, q, th: bo.finish(s, d, q0, p, q, th, config(dk)))(
+            dk, states, design, q0, poses, qs, params)
+        # the trace's poses are the design points, then the BO steps: the order of evaluation
+        return trace if truths is None else (trace, jax.tree.map(_steps_last, _stacked(truths)))
+
+    evaluate = make_evaluate(scan_config, qc_model, qs_model, expectation, scan_fn, feedbacks,
+                             with_ground_truth, dtype)
+    return LoopParts(init, acquire, evaluate, update, finish)
+
+
+def run_parts(parts: LoopParts, n_init: int, n_total: int, keys, phantoms, variables, dk_params):
+    """The closed loop driven from Python: :attr:`LoopParts.init`, then ``n_total`` evaluations
+    (the design's ``n_init`` first, then acquire), each followed by update, then finish.
+
+    ``parts`` may hold jitted or compiled programs (each called with the outputs of the one
+    before, so compiled programs need matching shardings: :func:`jaxus.sharding.shard_runs`
+    gives them). Returns what :func:`make_closed_loop`'s program returns for the same arguments.
+    """
+    states, design, design_steps = parts.init(keys, dk_params)
+    q0, poses, qs, params, truths = [], [], [], [], []
+    for i in range(n_total):
+        if i < n_init:
+            pose = design_steps[i]
+        else:
+            pose, states = parts.acquire(states, dk_params)
+            poses.append(pose)
+            params.append(states.params)
+        q, truth = parts.evaluate(pose, phantoms, variables)
+        (q0 if i < n_init else qs).append(q)
+        truths.append(truth)
+        states = parts.update(states, pose, q, dk_params)
+    return parts.finish(states, design, q0, poses, qs, params,
+                        None if truths[0] is None else truths, dk_params)
+
+
 def make_closed_loop(scan_config: ScanConfig, bo_config: bo.BOConfig, method: str, qc_model,
                      qs_model, expectation: bool = False, scan_fn=scan,
                      feedbacks: tuple[str, ...] = FEEDBACKS[:2], with_ground_truth: bool = False):
@@ -106,80 +266,36 @@ def make_closed_loop(scan_config: ScanConfig, bo_config: bo.BOConfig, method: st
     the scan the loop made anyway, so no second simulator program has to be compiled and run
     (:func:`make_ground_truth` re-scans the poses afterwards instead). ``scan_fn`` must then
     return ``quality`` and ``grade`` too.
-    """
-    if method not in bo.METHOD_NAMES:
-        raise ValueError(f"method must be one of {bo.METHOD_NAMES}, got {method!r}")
-    if unknown := sorted(set(feedbacks) - set(FEEDBACKS)):
-        raise ValueError(f"feedback must be one of {FEEDBACKS}, got {unknown}")
-    deep = method in bo.DEEP_KERNELS
-    base = dataclasses.replace(bo_config, deep_kernel_params=None)
-    plain = bo.method_config(method, base) if not deep else None
-    dtype = jnp.dtype(bo_config.dtype)
 
-    def config(dk):
-        return bo.method_config(method, base, deep_kernel_params=dk) if deep else plain
+    The program is :func:`make_loop_parts`'s parts in one ``lax.scan``; :func:`run_parts` runs
+    the same parts from a host loop.
+    """
+    parts = make_loop_parts(scan_config, bo_config, method, qc_model, qs_model, expectation,
+                            scan_fn, feedbacks, with_ground_truth)
+    n_init = bo_config.n_init
 
     def study(keys, phantoms, variables, dk_params):
-        F = len(feedbacks)
-        if keys.shape[0] != F or (deep and any(
-                leaf.shape[0] != F for leaf in jax.tree.leaves(dk_params))):
-            raise ValueError(f"keys and dk_params need a leading axis of {F} (one row per feedback "
-                             f"{feedbacks}); got keys {keys.shape}")
-        over = _over_cells
-        if not deep:
-            dk_params = None
-        # (P,) phantoms × (P, F·R) poses: two vmap levels, not three (each level re-batches the
-        # whole simulator, the biggest traced function); the phantom-only work stays per phantom
-        scan_cells = jax.vmap(jax.vmap(scan_fn, in_axes=(None, 0, None)), in_axes=(0, 0, None))
-        scores = [None if fb == "gt" else
-                  jax.vmap(_score(fb, qc_model, qs_model, variables, expectation))
-                  for fb in feedbacks]
-
-        def evaluate(poses):  # (F, P, R, d) -> (F, P, R)
-            F, P, R = poses.shape[:3]
-            by_phantom = jnp.moveaxis(poses, 1, 0).reshape(P, F * R, -1)
-            s = scan_cells(phantoms, by_phantom, scan_config)
-            s = jax.tree.map(lambda a: jnp.moveaxis(a.reshape((P, F, R) + a.shape[2:]), 0, 1), s)
-            gate = phantoms.min_force[:, None]
-            q = jnp.stack([
-                s.quality[f] if score is None else qc_with_force(
-                    score(s.image[f].reshape((P * R,) + s.image.shape[3:])).reshape(P, R),
-                    s.force[f], gate)
-                for f, score in enumerate(scores)])
-            return q.astype(dtype), ((s.quality, s.grade) if with_ground_truth else None)
-
-        n_init = bo_config.n_init
-        states = over(lambda dk, k: bo.init(k, config(dk)))(dk_params, keys)
-        design = space.from_unit(states.design, bo_config.box).astype(dtype)  # (F, P, R, n_init, d)
-        update = over(lambda dk, s, p, q: bo.update(s, p, q, config(dk)))
+        states, design, _ = parts.init(keys, dk_params)
 
         def step(states, i):
-            # evaluation i: the design point i for i < n_init, else the EI pose. The predicate
-            # depends on the scan counter only (unbatched), so this stays a real branch: the design
-            # steps skip the refit. One scan body = the objective traced and compiled once (one
-            # design point at a time for all runs, like the BO steps: a vmapped design would put
-            # n_init × runs images through the IQEs at once).
+            # evaluation i: the design point i for i < n_init, else the method's pose. The
+            # predicate depends on the scan counter only (unbatched), so this stays a real branch:
+            # the design steps skip the refit. One scan body = the objective traced and compiled
+            # once (one design point at a time for all runs, like the BO steps: a vmapped design
+            # would put n_init × runs images through the IQEs at once).
             poses, states = jax.lax.cond(
                 i < n_init,
                 lambda s: (design[:, :, :, jnp.minimum(i, n_init - 1)], s),
-                lambda s: over(lambda dk, s: bo.acquire(s, config(dk)))(dk_params, s),
+                lambda s: parts.acquire(s, dk_params),
                 states)
-            q, truth = evaluate(poses)
-            return update(dk_params, states, poses, q), (poses, q, states.params, truth)
+            q, truth = parts.evaluate(poses, phantoms, variables)
+            return parts.update(states, poses, q, dk_params), (poses, q, states.params, truth)
 
         states, (poses, qs, params, truth) = jax.lax.scan(step, states,
                                                           jnp.arange(bo_config.n_total))
-        q0, qs, poses = qs[:n_init], qs[n_init:], poses[n_init:]
         params = jax.tree.map(lambda a: a[n_init:], params)  # the design steps fit nothing
-
-        def steps_last(a):  # (T, F, P, R, ...) -> (F, P, R, T, ...)
-            return jnp.moveaxis(a, 0, 3)
-
-        trace = over(lambda dk, s, d, q0, p, q, th: bo.finish(s, d, q0, p, q, th, config(dk)))(
-            dk_params, states, design, steps_last(q0), steps_last(poses), steps_last(qs),
-            jax.tree.map(steps_last, params))
-        # the trace's poses are the design points, then the BO steps: the scan's order
-        return trace if truth is None else (trace, jax.tree.map(steps_last, truth))
+        return parts.finish(states, design, qs[:n_init], poses[n_init:], qs[n_init:], params,
+                            truth, dk_params)
 
     return study
 
