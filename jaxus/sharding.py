@@ -121,7 +121,8 @@ def cut_runs(tree, out_axis: int, runs: int):
     return jax.tree.map(lambda a: a[(slice(None),) * out_axis + (slice(0, runs),)], tree)
 
 
-def shard_runs(fn: Callable, mesh: Mesh, in_axes: Sequence[int | None], out_axis: int):
+def shard_runs(fn: Callable, mesh: Mesh, in_axes: Sequence[int | None], out_axis: int,
+               **jit_kwargs):
     """``jax.jit`` of ``fn`` with the run axis split over ``mesh``'s "runs" axis.
 
     Args:
@@ -129,6 +130,7 @@ def shard_runs(fn: Callable, mesh: Mesh, in_axes: Sequence[int | None], out_axis
       mesh: from :func:`run_mesh`.
       in_axes: per positional argument, the run axis of its leaves or None (replicated).
       out_axis: the run axis of every output leaf.
+      jit_kwargs: passed to ``jax.jit`` (e.g. ``compiler_options``).
 
     Returns:
       The jitted function (``.trace(...).lower().compile()`` as for any ``jax.jit``); the run
@@ -143,7 +145,7 @@ def shard_runs(fn: Callable, mesh: Mesh, in_axes: Sequence[int | None], out_axis
     # the same shardings on the jit: numpy / one-device inputs are placed by the call (JAX
     # refuses a run axis that is not a multiple of the mesh size, naming the argument)
     return jax.jit(mapped, in_shardings=tuple(NamedSharding(mesh, run_spec(a)) for a in in_axes),
-                   out_shardings=run_sharding(mesh, out_axis))
+                   out_shardings=run_sharding(mesh, out_axis), **jit_kwargs)
 
 
 def prepare(args: Sequence, in_axes: Sequence[int | None], mesh: Mesh):

@@ -22,7 +22,7 @@ from jaxus import bo, sharding  # noqa: E402
 from jaxus.iqe_flax import estimator  # noqa: E402
 from jaxus.iqe_flax.transforms import InputConfig  # noqa: E402
 from jaxus.phantom import PHANTOMS, ScanConfig, stack_phantoms  # noqa: E402
-from jaxus.study.loop import make_closed_loop  # noqa: E402
+from jaxus.study.loop import make_closed_loop, make_loop_parts, run_parts, shard_parts  # noqa: E402
 
 S = 16
 INP = InputConfig(size=S, channels=1, mean=(0.449,), std=(0.226,))
@@ -66,6 +66,12 @@ def main(out: str) -> None:
     # must not change at all
     other, _ = sharding.prepare((keys,) + args[1:], IN_AXES, mesh)
     res["sharded_other_padding"] = sharding.cut_runs(sharding.to_host(fn(*other)), 2, R)
+    # the study's way: the loop's parts as separate sharded programs driven from Python
+    parts = shard_parts(make_loop_parts(SC, BOC, "rbf", mc, ms, expectation=True,
+                                        scan_fn=fake_scan, feedbacks=FEEDBACKS),
+                        mesh, compiler_options=FAST)
+    res["split_sharded"] = sharding.cut_runs(sharding.to_host(run_parts(
+        parts, BOC.n_init, BOC.n_total, *placed)), 2, runs)
     flat = {f"{k}/{i}": np.asarray(leaf) for k, tr in res.items()
             for i, leaf in enumerate(jax.tree.leaves(tr))}
     np.savez(os.path.join(out, "result.npz"), **flat)

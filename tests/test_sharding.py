@@ -44,7 +44,8 @@ def four_devices(tmp_path_factory):
     info = json.loads((out / "sharding.json").read_text())
     z = np.load(out / "result.npz")
     res = {name: {leaf: z[f"{name}/{i}"] for i, leaf in enumerate(info["leaves"])}
-           for name in ("one_device", "sharded", "sharded_padded", "sharded_other_padding")}
+           for name in ("one_device", "sharded", "sharded_padded", "sharded_other_padding",
+                        "split_sharded")}
     return info, res
 
 
@@ -83,6 +84,14 @@ def test_sharded_closed_loop_equals_one_device(four_devices):
     pad = res["sharded_padded"]
     np.testing.assert_array_equal(pad[".poses"][:, :, 6:, :N_INIT], one[".poses"][:, :, :1, :N_INIT]
                                   .repeat(2, axis=2))
+
+
+def test_sharded_host_driven_parts_equal_the_sharded_scan(four_devices):
+    # the study's path (jaxus.study.loop.run_parts over shard_parts: each part its own sharded
+    # program) against the sharded one-scan program on the same 4 devices
+    _, res = four_devices
+    for leaf, a in res["sharded"].items():
+        np.testing.assert_array_equal(res["split_sharded"][leaf], a, err_msg=leaf)
 
 
 def test_padding_does_not_change_the_real_runs(four_devices):

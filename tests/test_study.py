@@ -25,7 +25,7 @@ from jaxus.iqe_flax.transforms import InputConfig
 from jaxus.phantom import PHANTOMS, ScanConfig, stack_phantoms
 from jaxus.study import config as study_config
 from jaxus.study import pipeline, report
-from jaxus.study.loop import make_closed_loop, make_objective
+from jaxus.study.loop import make_closed_loop, make_loop_parts, make_objective, run_parts
 
 S = 16
 INP = InputConfig(size=S, channels=1, mean=(0.449,), std=(0.226,))
@@ -164,6 +164,21 @@ def test_loop_ground_truth_is_the_label_of_each_evaluated_pose(loop):
                                    atol=1e-7, err_msg=name)
         np.testing.assert_array_equal(np.asarray(gg)[:, p_i].reshape(-1), s.grade)
     assert len(np.unique(np.asarray(gq))) > 10  # not a constant: every pose has its own label
+
+
+def test_host_driven_parts_equal_the_one_scan_program(loop):
+    # the study runs the loop's parts as separate programs from a host loop (one evaluate program
+    # for every method); it must give make_closed_loop's one-scan trace, design steps, BO steps,
+    # fitted params and all, bit for bit (same ops, same compiler options, on one CPU device)
+    mc, ms = loop["models"]
+    parts = make_loop_parts(SC, BOC, "rbf", mc, ms, expectation=True, scan_fn=fake_scan)
+    jitted = type(parts)(*(jax.jit(f, compiler_options=FAST) for f in parts))
+    tr = run_parts(jitted, BOC.n_init, BOC.n_total, loop["keys"], loop["phantoms"],
+                   loop["variables"], None)
+    jax.tree.map(np.testing.assert_array_equal, tr, loop["trace"])
+    # a wrong order of design and BO steps would show: the steps' poses are not the design's
+    assert not np.allclose(np.asarray(tr.poses[..., BOC.n_init:, :]),
+                           np.asarray(tr.poses[..., :1, :]))
 
 
 def test_feedback_rows_must_match_the_keys(loop):
@@ -451,12 +466,12 @@ def test_each_method_runs_once_across_studies(tmp_path, monkeypatch):
     # hold each method's own arrays in the study's order
     calls = []
 
-    def fake_run(config, method, models, variables, dk_params, phantoms, keys, log,
-                 cache_key="", program=None):
+    def fake_run(config, method, placed, evaluate, log, runs, program):
         calls.append(method)
-        if program is not None:  # compiled ahead (CPU): the program of this very method
-            assert program()["method"] == method
-        F, P, R = keys.shape[:3]
+        prep = program()
+        assert prep["method"] == method  # the program of this very method
+        assert evaluate["method"] == pipeline.EVALUATE  # the one shared evaluate program
+        F, P, R = placed[0].shape[:3]
         T = config.n_init + config.n_steps
         rng = np.random.default_rng(zlib.crc32(method.encode()))  # distinct data per method
         q = rng.uniform(0, 1, (F, P, R, T))
@@ -470,6 +485,9 @@ def test_each_method_runs_once_across_studies(tmp_path, monkeypatch):
     lowered = []
     monkeypatch.setattr(pipeline, "_lower_method",
                         lambda config, method, *a, **k: lowered.append(method) or {"method": method})
+    monkeypatch.setattr(pipeline, "_lower_evaluate",
+                        lambda *a, **k: lowered.append("evaluate") or {"method": "evaluate",
+                                                                      "how": "off", "out": None})
     monkeypatch.setattr(pipeline, "_compile_lowered", lambda prep: {**prep, "trace_lower_s": 1.0,
                                                                     "xla_compile_s": 2.0,
                                                                     "compiled_at": 0.0})
@@ -483,13 +501,15 @@ def test_each_method_runs_once_across_studies(tmp_path, monkeypatch):
         d.mkdir()
         pipeline.stage_bo(cfg, d, inputs, log=lambda *a: None)
     assert calls == ["rbf", "random", "lhs", "deep"]
-    # compiled ahead only where a study has several methods to run (not the one new cached-aside)
-    assert lowered == (["rbf", "random", "lhs", "deep"] if (os.cpu_count() or 1) > 1 else [])
+    # the evaluate program once per study that has methods to run, before them; each method's
+    # own programs once
+    assert lowered == ["evaluate", "rbf", "random", "evaluate", "lhs", "deep"]
     z = np.load(d / "traces.npz")
     assert list(z["methods"]) == ["lhs", "rbf", "deep", "random"]
     for i, m in enumerate(z["methods"]):
-        np.testing.assert_array_equal(z["q"][i], fake_run(more, m, *[None] * 4, np.zeros(
-            (2, 3, 3, 2)), None)[0]["q"])
+        np.testing.assert_array_equal(z["q"][i], fake_run(
+            more, m, (np.zeros((2, 3, 3, 2)),), {"method": "evaluate"}, None, 3,
+            lambda m=m: {"method": m})[0]["q"])
     timing = json.loads((d / "timing.json").read_text())
     assert timing["rbf"]["cached"] and "cached" not in timing["lhs"]
     # another budget is another cache entry

@@ -39,8 +39,8 @@ from jaxus import bo, space
 from jaxus.iqe_flax.score import qc_apply, qc_with_force, qs_apply
 from jaxus.phantom import ScanConfig, scan
 
-__all__ = ["FEEDBACKS", "LoopParts", "make_objective", "make_evaluate", "make_loop_parts", "run_parts",
-           "make_closed_loop", "make_ground_truth"]
+__all__ = ["FEEDBACKS", "LoopParts", "RUN_AXES", "make_objective", "make_evaluate",
+           "make_loop_parts", "shard_parts", "run_parts", "make_closed_loop", "make_ground_truth"]
 
 FEEDBACKS = ("qc", "qs", "gt")  # "gt": the simulator's label (no estimator)
 
@@ -122,6 +122,22 @@ class LoopParts(NamedTuple):
     evaluate: Callable
     update: Callable
     finish: Callable
+
+
+# The run axis of every argument of each part (None: the same for every run), for
+# jaxus.sharding.shard_runs; every output's run axis is 2.
+RUN_AXES = LoopParts(init=(2, None), acquire=(2, None), evaluate=(2, None, None),
+                     update=(2, 2, 2, None), finish=(2,) * 7 + (None,))
+
+
+def shard_parts(parts: LoopParts, mesh, **jit_kwargs) -> LoopParts:
+    """Each part jitted with its run axis split over ``mesh`` (``jaxus.sharding.shard_runs``
+    with :data:`RUN_AXES`); ``jit_kwargs`` go to ``jax.jit``. Give :func:`run_parts` the keys
+    placed by ``jaxus.sharding.prepare``."""
+    from jaxus import sharding
+
+    return LoopParts(*(sharding.shard_runs(fn, mesh, axes, out_axis=2, **jit_kwargs)
+                       for fn, axes in zip(parts, RUN_AXES, strict=True)))
 
 
 def _check_names(method: str, feedbacks: tuple[str, ...]) -> None:

@@ -344,44 +344,117 @@ _TRACE_FIELDS = ("poses", "q", "best_so_far", "gt", "gt_grade", "n_nonfinite", "
                  "n_degenerate_fits")
 
 
-def _lower_method(config: StudyConfig, method: str, models, variables, dk_params, phantoms,
-                  keys, cache_key: str = "", devices=None) -> dict:
-    """Trace and lower one method's closed-loop program (see :func:`_run_method`): a dict with
-    ``lowered``, its sharded ``args``, ``how`` (exported program "hit" | "miss" | "off"), the
-    ``mesh`` and ``trace_lower_s``."""
-    from jaxus import compile_cache, sharding
-    from jaxus.study.loop import make_closed_loop
+EVALUATE = "evaluate"  # the shared program's name beside the methods' in compile_ahead
+_N_POSE = 6
 
-    mc, ms = models
-    mesh = sharding.run_mesh(devices)
-    in_axes = (2, None, None, None)  # keys (F, P, R, 2) split over the devices; the rest whole
-    base = sharding.shard_runs(
-        make_closed_loop(scan_config(config), bo_config(config), method, mc, ms,
-                         config.qc_expectation, feedbacks=config.feedbacks,
-                         with_ground_truth=True),
-        mesh, in_axes, out_axis=2)
-    args, _ = sharding.prepare((keys, phantoms, variables, dk_params), in_axes, mesh)
-    if jax.process_count() > 1:
-        cache_key = ""  # several processes: no exported-program cache (single-process only)
-    t0 = time.perf_counter()
-    call, how = (compile_cache.exported(base, args, key=f"study-bo:{cache_key}") if cache_key
-                 else (base, "off"))
+
+def _lower_part(fn, args, in_axes, mesh, key: str):
+    """Shard ``fn``'s run axis over ``mesh`` (axis 2 of every output), trace and lower it for
+    ``args`` (arrays or ``jax.ShapeDtypeStruct``): ``(lowered, how, out)`` with ``how`` the
+    exported-program outcome ("hit" | "miss" | "off", :func:`jaxus.compile_cache.exported`
+    under ``key``; "" = off) and ``out`` the outputs as ``ShapeDtypeStruct``s placed as the
+    program places them (the next part's arguments)."""
+    from jaxus import compile_cache, sharding
+
+    base = sharding.shard_runs(fn, mesh, in_axes, out_axis=2)
+    call, how = compile_cache.exported(base, args, key=key) if key else (base, "off")
     try:
-        lowered = jax.jit(call).trace(*args).lower()
+        traced = jax.jit(call).trace(*args)
     except Exception:  # noqa: BLE001 - a stored program that does not fit these arguments
         if how == "off":
             raise
         how = "off"
-        lowered = jax.jit(base).trace(*args).lower()
-    return {"lowered": lowered, "args": args, "how": how, "mesh": mesh,
+        traced = jax.jit(base).trace(*args)
+    placed = sharding.run_sharding(mesh, 2)
+    out = jax.tree.map(lambda o: jax.ShapeDtypeStruct(o.shape, o.dtype, sharding=placed),
+                       traced.out_info)
+    return traced.lower(), how, out
+
+
+def _how(outcomes: list[str]) -> str:
+    """One exported-program outcome for several programs: "miss" if any was exported now, "hit"
+    if all were loaded, else "off"."""
+    return "miss" if "miss" in outcomes else "hit" if set(outcomes) == {"hit"} else "off"
+
+
+def _place_inputs(config: StudyConfig, variables, dk_params, phantoms, keys, devices=None):
+    """``(mesh, (keys, phantoms, variables, dk_params) placed on it)``: the run axis R of the keys
+    split over ``devices`` (``jaxus.sharding.run_mesh``), padded to a multiple of their number."""
+    from jaxus import sharding
+
+    mesh = sharding.run_mesh(devices)
+    args, _ = sharding.prepare((keys, phantoms, variables, dk_params), (2, None, None, None), mesh)
+    return mesh, args
+
+
+def _lower_evaluate(config: StudyConfig, models, mesh, placed, cache_key: str = "") -> dict:
+    """Trace and lower the closed loop's evaluate program (MJX scan, estimators, force gate; see
+    ``jaxus.study.loop.make_evaluate``), shared by every method: a dict with ``lowered``, ``how``,
+    ``out`` (its outputs, abstract) and ``trace_lower_s``."""
+    from jaxus import sharding
+    from jaxus.study.loop import RUN_AXES, make_evaluate
+
+    mc, ms = models
+    keys, phantoms, variables, _ = placed
+    F, P, R = keys.shape[:3]
+    poses = jax.ShapeDtypeStruct((F, P, R, _N_POSE), jnp.dtype(bo_config(config).dtype),
+                                 sharding=sharding.run_sharding(mesh, 2))
+    fn = make_evaluate(scan_config(config), mc, ms, config.qc_expectation, feedbacks=config.feedbacks,
+                       with_ground_truth=True, dtype=bo_config(config).dtype)
+    if jax.process_count() > 1:
+        cache_key = ""  # several processes: no exported-program cache (single-process only)
+    t0 = time.perf_counter()
+    lowered, how, out = _lower_part(fn, (poses, phantoms, variables), RUN_AXES.evaluate, mesh,
+                                    f"study-eval:{cache_key}" if cache_key else "")
+    return {"lowered": lowered, "how": how, "out": out, "mesh": mesh,
             "trace_lower_s": time.perf_counter() - t0}
 
 
-def _compile_lowered(prep: dict) -> dict:
-    """``prep`` of :func:`_lower_method` with ``compiled`` and ``xla_compile_s`` added (XLA
-    releases the GIL while it compiles, so this may run on a worker thread)."""
+def _lower_method(config: StudyConfig, method: str, models, mesh, placed, evaluated,
+                  cache_key: str = "") -> dict:
+    """Trace and lower one method's programs of the host-driven closed loop (``init``,
+    ``acquire``, ``update``, ``finish`` of ``jaxus.study.loop.make_loop_parts``; the shared
+    evaluate program is :func:`_lower_evaluate`'s, whose abstract outputs are ``evaluated``): a
+    dict with ``lowered`` ({part: Lowered}), ``how`` and ``trace_lower_s``."""
+    from jaxus import bo
+    from jaxus.study.loop import RUN_AXES, make_loop_parts
+
+    mc, ms = models
+    keys, _, _, dk = placed
+    if method not in bo.DEEP_KERNELS:
+        dk = None
+    parts = make_loop_parts(scan_config(config), bo_config(config), method, mc, ms,
+                            config.qc_expectation, feedbacks=config.feedbacks,
+                            with_ground_truth=True)
+    if jax.process_count() > 1:
+        cache_key = ""
     t0 = time.perf_counter()
-    compiled = prep["lowered"].compile()
+    lowered, hows = {}, []
+
+    def lower(part, args):
+        low, how, out = _lower_part(getattr(parts, part), args, getattr(RUN_AXES, part), mesh,
+                                    f"study-bo:{cache_key}:{part}" if cache_key else "")
+        lowered[part] = low
+        hows.append(how)
+        return out
+
+    states, design, _ = lower("init", (keys, dk))
+    pose, fitted = lower("acquire", (states, dk))
+    q, truth = evaluated
+    lower("update", (states, pose, q, dk))
+    n_init, n_steps = config.n_init, config.n_steps
+    lower("finish", (states, design, [q] * n_init, [pose] * n_steps, [q] * n_steps,
+                     [fitted.params] * n_steps, [truth] * (n_init + n_steps), dk))
+    return {"lowered": lowered, "how": _how(hows), "trace_lower_s": time.perf_counter() - t0}
+
+
+def _compile_lowered(prep: dict) -> dict:
+    """``prep`` of :func:`_lower_method` / :func:`_lower_evaluate` with ``compiled`` (one
+    executable, or a dict of them) and ``xla_compile_s`` added (XLA releases the GIL while it
+    compiles, so this may run on a worker thread)."""
+    t0 = time.perf_counter()
+    low = prep["lowered"]
+    compiled = {k: v.compile() for k, v in low.items()} if isinstance(low, dict) else low.compile()
     t1 = time.perf_counter()
     return {**prep, "compiled": compiled, "xla_compile_s": t1 - t0, "compiled_at": t1}
 
@@ -400,47 +473,48 @@ def compile_ahead(lower: Callable[[str], dict], names: list[str], workers: int) 
         pool.shutdown(wait=False)  # the futures finish; no new work
 
 
-def _run_method(config: StudyConfig, method: str, models, variables, dk_params, phantoms, keys,
-                log: Callable, cache_key: str = "", devices=None,
-                program: Callable[[], dict] | None = None) -> tuple[dict, dict]:
-    """One method's closed-loop runs (one compiled program) and the ground truth of every pose
-    (the simulator's label of each evaluated image, from the same program):
-    ``({field: (F, P, R, ...) array}, timing)``.
+def _run_method(config: StudyConfig, method: str, placed, evaluate: dict, log: Callable,
+                runs: int, program: Callable[[], dict]) -> tuple[dict, dict]:
+    """One method's closed-loop runs and the ground truth of every pose (the simulator's label
+    of each evaluated image, from the evaluate program): ``({field: (F, P, R, ...) array},
+    timing)``.
 
-    The run axis R is sharded over ``devices`` (``jaxus.sharding.run_mesh``: default every device
-    of every process), padded to a multiple of their number; the padding is cut off here.
+    ``placed``: :func:`_place_inputs`'s arguments (the run axis padded to a multiple of the
+    devices; the padding is cut off here, leaving ``runs``). ``evaluate``: the compiled shared
+    program (:func:`_compile_lowered` of :func:`_lower_evaluate`). ``program``: returns this
+    method's compiled parts (:func:`compile_ahead`'s future's ``result``, or a compile here).
+    The loop is ``jaxus.study.loop.run_parts``: 5 + 50 evaluations driven from Python, each
+    part one executable, so the simulator and estimators are compiled once per study."""
+    from jaxus import bo, compile_cache, sharding
+    from jaxus.study.loop import LoopParts, run_parts
 
-    With the persistent cache on, the program is also stored as an exported program under
-    ``cache_key`` (the method directory's name: its hash covers every setting the program closes
-    over), so a later study with the same settings loads it without tracing.
-
-    ``program``: returns the already compiled program (:func:`compile_ahead`'s future's
-    ``result``); default: trace and compile it here."""
-    from jaxus import compile_cache, sharding
-
-    F, P, R = keys.shape[:3]
+    keys, phantoms, variables, dk = placed
+    if method not in bo.DEEP_KERNELS:
+        dk = None
+    F, P = keys.shape[:2]
     hits = compile_cache.stats()
     t_wait = time.perf_counter()
-    prep = program() if program is not None else _compile_lowered(_lower_method(
-        config, method, models, variables, dk_params, phantoms, keys, cache_key, devices))
+    prep = program()
     wait_s = time.perf_counter() - t_wait
-    args, how, mesh = prep["args"], prep["how"], prep["mesh"]
+    c = prep["compiled"]
+    parts = LoopParts(init=c["init"], acquire=c["acquire"], evaluate=evaluate["compiled"],
+                      update=c["update"], finish=c["finish"])
     t2 = time.perf_counter()
-    tr, (gq, gg) = jax.block_until_ready(prep["compiled"](*args))
+    tr, (gq, gg) = jax.block_until_ready(run_parts(parts, config.n_init, config.n_init
+                                                   + config.n_steps, keys, phantoms, variables, dk))
     t3 = time.perf_counter()
-    tr, gq, gg = sharding.cut_runs(sharding.to_host((tr, gq, gg)), 2, R)
-    n_dev = mesh.devices.size
-    # compiled ahead on threads, the cache counters of overlapping compiles mix: then the
-    # outcome is the stage's so far (a hit means at least one of them hit)
-    cache = _cache_outcome(hits if program is None else {"hits": 0, "misses": 0},
+    tr, gq, gg = sharding.cut_runs(sharding.to_host((tr, gq, gg)), 2, runs)
+    n_dev = evaluate["mesh"].devices.size
+    cache = _cache_outcome(hits if not prep.get("ahead") else {"hits": 0, "misses": 0},
                            compile_cache.stats())
-    exp_words = {"hit": "program loaded, not traced", "miss": "program exported",
+    how = prep["how"]
+    exp_words = {"hit": "programs loaded, not traced", "miss": "programs exported",
                  "off": "not exported"}[how]
     compile_s = prep["trace_lower_s"] + prep["xla_compile_s"]
-    ahead = "" if program is None else f"; compiled ahead, waited {wait_s:.1f} s"
+    ahead = f"; compiled ahead, waited {wait_s:.1f} s" if prep.get("ahead") else ""
     log(f"bo {method}: compile {compile_s:.1f} s (trace+lower {prep['trace_lower_s']:.1f} s, "
         f"{exp_words}; XLA {prep['xla_compile_s']:.1f} s, {_CACHE_WORDS[cache]}{ahead}), "
-        f"{F * P * R} runs × {config.n_steps} steps in {t3 - t2:.1f} s"
+        f"{F * P * runs} runs × {config.n_steps} steps in {t3 - t2:.1f} s"
         + (f" on {n_dev} devices" if n_dev > 1 else ""))
     poses = np.asarray(tr.poses)  # (F, P, R, T, 6)
     out = {"poses": poses, "q": np.asarray(tr.qualities), "best_so_far": np.asarray(tr.best_so_far),
@@ -449,24 +523,25 @@ def _run_method(config: StudyConfig, method: str, models, variables, dk_params, 
            "n_degenerate_fits": np.asarray(tr.n_degenerate_fits)}
     timing = {"compile_s": compile_s, "trace_lower_s": prep["trace_lower_s"],
               "xla_compile_s": prep["xla_compile_s"], "compile_cache": cache,
-              "exported_program": how, "run_s": t3 - t2, "runs": F * P * R, "devices": n_dev,
-              "padded_runs": F * P * args[0].shape[2]}
-    if program is not None:
+              "exported_program": how, "run_s": t3 - t2, "runs": F * P * runs, "devices": n_dev,
+              "padded_runs": F * P * keys.shape[2]}
+    if prep.get("ahead"):
         timing["compile_wait_s"] = wait_s
     return out, timing
 
 
 def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=None,
              compile_threads: int | None = None) -> None:
-    """All BO runs: one compiled program per method, vmapped over feedbacks × phantoms × runs
-    and sharded over ``devices`` (default all; see :func:`_run_method`); each method's runs
-    cached in :func:`method_dir` (reused by any study with the same settings). With several
-    processes every process runs this stage (the runs are split over all of their devices) and
-    process 0 writes the files.
+    """All BO runs, vmapped over feedbacks × phantoms × runs and sharded over ``devices``
+    (default all; see :func:`_run_method`): one evaluate program (simulator + estimators) shared
+    by every method and each method's own four small programs (``jaxus.study.loop.LoopParts``);
+    each method's runs cached in :func:`method_dir` (reused by any study with the same
+    settings). With several processes every process runs this stage (the runs are split over all
+    of their devices) and process 0 writes the files.
 
-    ``compile_threads``: on a CPU (default: as many as it has cores) the methods' programs are
-    traced in turn and compiled on that many threads ahead of their runs (:func:`compile_ahead`);
-    on an accelerator (default 1) each compiles just before it runs."""
+    ``compile_threads``: on a CPU (default: as many as it has cores) the programs are traced in
+    turn and compiled on that many threads ahead of their runs (:func:`compile_ahead`); on an
+    accelerator (default 1) each compiles just before it runs."""
     from tqdm import tqdm
 
     from jaxus import bo, deep_kernel
@@ -484,19 +559,42 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=
     results, timing = {}, {}
     writer = jax.process_index() == 0
     dirs = {m: method_dir(config, d.parent, inputs, m, n_devices(devices)) for m in config.methods}
+    # the evaluate program's exported-program key: the BO stage's settings without the methods
+    # (the hash of a method directory with "method" = "evaluate")
+    evaluate_key = method_dir(config, d.parent, inputs, EVALUATE, n_devices(devices)).name
     todo = [m for m in config.methods if not (dirs[m] / "DONE").is_file()]
     dev_kw = {} if devices is None else {"devices": devices}
 
-    def lower(method):
-        return _lower_method(config, method, (mc, ms), variables,
-                             dk_params if method in bo.DEEP_KERNELS else None, phantoms, keys,
-                             cache_key=dirs[method].name, **dev_kw)
+    mesh = placed = None
+    if todo:
+        mesh, placed = _place_inputs(config, variables, dk_params, phantoms, keys, **dev_kw)
+    lowered_evaluate = {}
+
+    def lower(name):
+        if name == EVALUATE:
+            lowered_evaluate.update(_lower_evaluate(config, (mc, ms), mesh, placed,
+                                                    cache_key=evaluate_key))
+            return lowered_evaluate
+        return _lower_method(config, name, (mc, ms), mesh, placed, lowered_evaluate["out"],
+                             cache_key=dirs[name].name)
 
     if compile_threads is None:  # XLA:CPU compiles on one thread: overlap them on a CPU
         compile_threads = (os.cpu_count() or 1) if jax.default_backend() == "cpu" else 1
+    names = [EVALUATE] + todo if todo else []
     t_compile = time.perf_counter()
-    ahead = (compile_ahead(lower, todo, min(compile_threads, len(todo)))
-             if compile_threads > 1 and len(todo) > 1 else {})
+    ahead = (compile_ahead(lower, names, min(compile_threads, len(names)))
+             if compile_threads > 1 and names else {})
+    evaluate = None
+    if todo:
+        prep = ahead[EVALUATE].result() if ahead else _compile_lowered(lower(EVALUATE))
+        evaluate = prep
+        timing[EVALUATE] = {"compile_s": prep["trace_lower_s"] + prep["xla_compile_s"],
+                            "trace_lower_s": prep["trace_lower_s"],
+                            "xla_compile_s": prep["xla_compile_s"],
+                            "exported_program": prep["how"]}
+        log(f"bo {EVALUATE} (simulator + estimators, one program for every method): compile "
+            f"{timing[EVALUATE]['compile_s']:.1f} s (trace+lower {prep['trace_lower_s']:.1f} s, "
+            f"XLA {prep['xla_compile_s']:.1f} s)")
     for method in tqdm(config.methods, desc="bo", unit="method", disable=not writer):
         md = dirs[method]
         if method not in todo:
@@ -505,11 +603,12 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=
             timing[method] = {**json.loads((md / "timing.json").read_text()), "cached": True}
             log(f"bo {method}: cached ({md})")
             continue
-        results[method], timing[method] = _run_method(
-            config, method, (mc, ms), variables,
-            dk_params if method in bo.DEEP_KERNELS else None, phantoms, keys, log,
-            cache_key=md.name, **dev_kw,
-            **({"program": ahead[method].result} if method in ahead else {}))
+        if method in ahead:
+            program = (lambda f: lambda: {**f.result(), "ahead": True})(ahead[method])
+        else:
+            program = (lambda m: lambda: _compile_lowered(lower(m)))(method)
+        results[method], timing[method] = _run_method(config, method, placed, evaluate, log, R,
+                                                      program)
         if not writer:
             continue
         md.mkdir(parents=True, exist_ok=True)
@@ -520,8 +619,8 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=
         return
     if ahead:  # what a user waits for the compiles, overlapped on threads
         done = [f.result() for f in ahead.values()]
-        timing["compile_ahead"] = {"threads": min(compile_threads, len(todo)),
-                                   "programs": todo,
+        timing["compile_ahead"] = {"threads": min(compile_threads, len(names)),
+                                   "programs": names,
                                    "sum_compile_s": sum(p["trace_lower_s"] + p["xla_compile_s"]
                                                         for p in done),
                                    "compile_wall_s": max(p["compiled_at"] for p in done) - t_compile}

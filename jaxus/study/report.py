@@ -362,6 +362,11 @@ def timing_lines(bo_timing: dict) -> list[str]:
     for method, t in bo_timing.items():
         if not isinstance(t, dict) or method == "compile_ahead":
             continue
+        if method == "evaluate":  # the shared simulator + estimators program (no runs of its own)
+            lines.append(f"bo evaluate (simulator + estimators, one program for every method): "
+                         f"compile {t['compile_s']:.1f} s = trace+lower {t['trace_lower_s']:.1f} + "
+                         f"XLA {t['xla_compile_s']:.1f}")
+            continue
         kind = words.get(t.get("compile_cache"), "compile")
         if t.get("cached"):
             kind = "runs reused from an earlier study (then: " + kind
