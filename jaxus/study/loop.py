@@ -18,6 +18,12 @@ methods). Each method is its own program (static settings; different GP feature 
 chosen by ``lax.cond`` on the step index), so the simulator and the estimators are traced and
 compiled once, not twice.
 
+The program is built from :class:`LoopParts` (``make_loop_parts``): init, acquire, evaluate,
+update, finish. ``jaxus study`` calls the parts from a host loop instead (:func:`run_parts`, each
+part its own executable), so one evaluate program — the simulator and the estimators, most of
+the compile — serves every method of a study; the traces are the one-scan program's, bit for
+bit on the tests' loops.
+
 The feedbacks: "qc" and "qs" are the trained estimators (never the ground truth), q forced to 0
 below the phantom's contact minimum (``qc_with_force``); "gt" is the simulator's own label of the
 image (an ablation: BO with a perfect estimator). The ground truth of every evaluated pose comes
