@@ -4,7 +4,7 @@
 #   1. on the GPU at once (their times are shared-GPU times, no preallocation): the paper study on
 #      the current world, then the baselines study on its cached stages (B, E) | Tables I/II (C);
 #   2. then each alone on the GPU (timings and memory): A1 (10 000 GP-EI runs), D1 (closed loop
-#      cold/warm), D2 (autotuner off), A2 (the largest closed loop that fits).
+#      cold/warm), A2 (the largest closed loop that fits), D2 (autotuner off).
 # Usage: bash experiments/device_job.sh start 'bash experiments/gpu_s9.sh /tmp/job/out' wait 540
 set -u
 source "$(dirname "$0")/gpu_parts.sh" "${1:?output dir}"
@@ -13,6 +13,6 @@ part_c & c=$!
 wait $be; wait $c
 part_a1 1
 part_d1
-part_d2
 part_a2
+part_d2
 stamp "all done"
