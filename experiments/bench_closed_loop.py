@@ -73,8 +73,72 @@ def build(preset: str, runs: int, kernel: str, steps: int = 50, settle: str = "e
                              **extra)
     info = {"preset": preset, "kernel": kernel, "settle": settle, "iqe_dtype": mc.config.dtype,
             "image_size": cfg.image_size, "cells": "2 feedbacks x 3 phantoms x runs",
-            "simulator": simulator}
+            "simulator": simulator, "_ctx": (cfg, mc, ms, extra)}  # _ctx: for --parts, not JSON
     return study, (keys, phantoms, variables, dk_params), info
+
+
+def bench_parts(args, ctx, study_args, cache_dir):
+    """``jaxus study``'s way (jaxus.study.pipeline): the shared evaluate program (MJX, both
+    estimators) and the method's four small programs, traced in turn and compiled (on
+    ``--compile-threads`` threads beside each other, as the study does on a CPU), then driven from
+    Python (``jaxus.study.loop.run_parts``). Returns (compile timings, run times, trace)."""
+    from coldwarm import _cache_counts
+
+    from jaxus.study.loop import LoopParts, run_parts
+
+    cfg, mc, ms, extra = ctx
+    if extra:
+        raise SystemExit("--parts times the MJX simulator only (no --simulator analytic)")
+    keys, phantoms, variables, dk = study_args
+    mesh, placed = pipeline._place_inputs(cfg, variables, dk, phantoms, keys,
+                                          devices=args.devices or None)
+    key = ""
+    if cache_dir is not None and not args.no_exported:
+        key = (f"bench-parts:{args.preset}:{args.kernel}:{args.steps}:{args.settle}:"
+               f"{mc.config.dtype}")
+    shared = {}
+
+    def lower(name):
+        if name == "evaluate":
+            shared.update(pipeline._lower_evaluate(cfg, (mc, ms), mesh, placed, cache_key=key))
+            return shared
+        return pipeline._lower_method(cfg, name, (mc, ms), mesh, placed, shared["out"],
+                                      cache_key=key)
+
+    before = _cache_counts()
+    t0 = time.perf_counter()
+    names = ["evaluate", args.kernel]
+    if args.compile_threads > 1:
+        done = {n: f.result() for n, f in pipeline.compile_ahead(
+            lower, names, args.compile_threads).items()}
+    else:
+        done = {n: pipeline._compile_lowered(lower(n)) for n in names}
+    wall = time.perf_counter() - t0
+    after = _cache_counts()
+    ev, me = done["evaluate"], done[args.kernel]
+    ct = {"total_s": round(wall, 2),
+          "trace_s": round(ev["trace_lower_s"] + me["trace_lower_s"], 2), "lower_s": 0.0,
+          "compile_s": round(ev["xla_compile_s"] + me["xla_compile_s"], 2),
+          "evaluate": {"trace_lower_s": round(ev["trace_lower_s"], 2),
+                       "xla_s": round(ev["xla_compile_s"], 2), "exported": ev["how"]},
+          "method": {"trace_lower_s": round(me["trace_lower_s"], 2),
+                     "xla_s": round(me["xla_compile_s"], 2), "exported": me["how"]},
+          "threads": args.compile_threads,
+          "cache_hits": after["hits"] - before["hits"],
+          "cache_misses": after["misses"] - before["misses"]}
+    c = me["compiled"]
+    parts = LoopParts(init=c["init"], acquire=c["acquire"], evaluate=ev["compiled"],
+                      update=c["update"], finish=c["finish"])
+    _, ph, var, dkp = placed
+    if args.kernel not in bo.DEEP_KERNELS:
+        dkp = None
+    times, tr = [], None
+    for _ in range(args.repeats):
+        t2 = time.perf_counter()
+        tr, _truth = jax.block_until_ready(run_parts(parts, cfg.n_init, cfg.n_init + cfg.n_steps,
+                                                     placed[0], ph, var, dkp))
+        times.append(time.perf_counter() - t2)
+    return ct, times, tr
 
 
 def main(argv=None):
@@ -98,6 +162,12 @@ def main(argv=None):
     ap.add_argument("--no-exported", action="store_true",
                     help="with the cache on, still trace the program (no jax.export artifact: "
                          "the XLA cache alone)")
+    ap.add_argument("--parts", action="store_true",
+                    help="jaxus study's programs: the shared evaluate program + the method's four "
+                         "parts driven from Python (default: make_closed_loop's one scan program)")
+    ap.add_argument("--compile-threads", type=int, default=1,
+                    help="with --parts: compile the evaluate program and the method's parts on "
+                         "this many threads beside each other")
     ap.add_argument("--out")
     add_cache_args(ap)
     args = ap.parse_args(argv)
@@ -115,7 +185,27 @@ def main(argv=None):
     cache_dir = setup_cache(args)
     study, study_args, info = build(args.preset, args.runs, args.kernel, args.steps, args.settle,
                                     args.dtype, simulator=args.simulator)
+    ctx = info.pop("_ctx")
     keys, phantoms, variables, dk_params = study_args
+    if args.parts:
+        ct, times, tr = bench_parts(args, ctx, study_args, cache_dir)
+        print(f"compile {ct['total_s']:.1f} s wall on {ct['threads']} thread(s) (trace+lower "
+              f"{ct['trace_s']:.1f}, XLA {ct['compile_s']:.1f}: evaluate {ct['evaluate']}, "
+              f"{args.kernel} {ct['method']}; persistent cache {cache_dir}: {ct['cache_hits']} "
+              f"hits, {ct['cache_misses']} misses)", flush=True)
+        F, P = keys.shape[:2]
+        res = {"device": jax.devices()[0].device_kind, "jax": jax.__version__,
+               "kernel": args.kernel, "preset": args.preset, "runs": F * P * args.runs,
+               "steps": args.steps, "program": "parts", "dtype": info["iqe_dtype"],
+               "settle": args.settle, "compile_s": ct["total_s"], "compile": ct,
+               "cache_dir": cache_dir, "run_s": times,
+               "finite": None if tr is None else bool(jnp.all(jnp.isfinite(tr.qualities))),
+               "peak_bytes": (jax.devices()[0].memory_stats() or {}).get("peak_bytes_in_use")}
+        emit(res)
+        if args.out:
+            with open(args.out, "w") as f:
+                json.dump(res, f, indent=2)
+        return
     n_dev = len(jax.devices()) if args.devices == 0 else args.devices
     if args.devices is not None:  # sharded: the run axis split over n_dev devices
         mesh = sharding.run_mesh(n_dev)

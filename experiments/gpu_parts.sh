@@ -11,6 +11,8 @@
 #   part_d1            the paper-size closed loop (60 DK runs) cold, then warm from the exported
 #                      program + XLA cache, each in a fresh process (issue 14)
 #   part_d2            part_d1's cold compile with XLA's GPU autotuner off (issue 14)
+#   part_d3            part_d1 as `jaxus study` runs it: the shared evaluate program + the method's
+#                      four parts, compiled on 4 threads beside each other, cold then warm (issue 14)
 #   part_e             the baselines study on part_b's cached stages, --preset baselines --runs 100
 #                      (issue 11; run after part_b, in the same study directory)
 out=${1:?output dir}
@@ -75,6 +77,13 @@ part_d1() {
   timeout 300 python $E/bench_closed_loop.py --runs 10 --kernel deep --repeats 2 --cold-warm \
     --out "$out/D/closed_loop_coldwarm.json" 2>&1 | quiet | tail -20 > "$out/D/coldwarm.log"
   stamp "D1 rc=${PIPESTATUS[0]}"
+}
+
+part_d3() {
+  timeout 300 python $E/bench_closed_loop.py --runs 10 --kernel deep --repeats 2 --cold-warm \
+    --parts --compile-threads 4 --out "$out/D/closed_loop_parts_coldwarm.json" 2>&1 | quiet \
+    | tail -20 > "$out/D/parts_coldwarm.log"
+  stamp "D3 rc=${PIPESTATUS[0]}"
 }
 
 part_d2() {
