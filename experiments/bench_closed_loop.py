@@ -31,6 +31,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from coldwarm import add_cache_args, cold_warm, emit, setup_cache, timed_compile
 
 from jaxus import bo, deep_kernel, sharding
@@ -90,8 +91,9 @@ def bench_parts(args, ctx, study_args, cache_dir):
     if extra:
         raise SystemExit("--parts times the MJX simulator only (no --simulator analytic)")
     keys, phantoms, variables, dk = study_args
-    mesh, placed = pipeline._place_inputs(cfg, variables, dk, phantoms, keys,
-                                          devices=args.devices or None)
+    # one device unless --devices (0: all), as the one-scan path
+    n_dev = 1 if args.devices is None else (None if args.devices == 0 else args.devices)
+    mesh, placed = pipeline._place_inputs(cfg, variables, dk, phantoms, keys, devices=n_dev)
     key = ""
     if cache_dir is not None and not args.no_exported:
         key = (f"bench-parts:{args.preset}:{args.kernel}:{args.steps}:{args.settle}:"
@@ -116,9 +118,12 @@ def bench_parts(args, ctx, study_args, cache_dir):
     wall = time.perf_counter() - t0
     after = _cache_counts()
     ev, me = done["evaluate"], done[args.kernel]
+    # trace_s holds the lowering too (lower_s 0); compile_s is the XLA seconds summed over the
+    # programs (on threads they overlap: total_s is the wall time)
     ct = {"total_s": round(wall, 2),
           "trace_s": round(ev["trace_lower_s"] + me["trace_lower_s"], 2), "lower_s": 0.0,
           "compile_s": round(ev["xla_compile_s"] + me["xla_compile_s"], 2),
+          "devices": int(mesh.devices.size), "padded_runs": int(np.prod(placed[0].shape[:3])),
           "evaluate": {"trace_lower_s": round(ev["trace_lower_s"], 2),
                        "xla_s": round(ev["xla_compile_s"], 2), "exported": ev["how"]},
           "method": {"trace_lower_s": round(me["trace_lower_s"], 2),
@@ -135,9 +140,11 @@ def bench_parts(args, ctx, study_args, cache_dir):
     times, tr = [], None
     for _ in range(args.repeats):
         t2 = time.perf_counter()
-        tr, _truth = jax.block_until_ready(run_parts(parts, cfg.n_init, cfg.n_init + cfg.n_steps,
+        tr, _truth = jax.block_until_ready(run_parts(parts, cfg.n_init + cfg.n_steps,
                                                      placed[0], ph, var, dkp))
         times.append(time.perf_counter() - t2)
+    if tr is not None:
+        tr = sharding.cut_runs(sharding.to_host(tr), 2, keys.shape[2])
     return ct, times, tr
 
 
@@ -196,7 +203,8 @@ def main(argv=None):
         F, P = keys.shape[:2]
         res = {"device": jax.devices()[0].device_kind, "jax": jax.__version__,
                "kernel": args.kernel, "preset": args.preset, "runs": F * P * args.runs,
-               "steps": args.steps, "program": "parts", "dtype": info["iqe_dtype"],
+               "steps": args.steps, "program": "parts", "devices": ct["devices"],
+               "padded_runs": ct["padded_runs"], "dtype": info["iqe_dtype"],
                "settle": args.settle, "compile_s": ct["total_s"], "compile": ct,
                "cache_dir": cache_dir, "run_s": times,
                "finite": None if tr is None else bool(jnp.all(jnp.isfinite(tr.qualities))),

@@ -22,6 +22,8 @@ from jaxus import bo, sharding  # noqa: E402
 from jaxus.iqe_flax import estimator  # noqa: E402
 from jaxus.iqe_flax.transforms import InputConfig  # noqa: E402
 from jaxus.phantom import PHANTOMS, ScanConfig, stack_phantoms  # noqa: E402
+from jaxus.study import config as study_config  # noqa: E402
+from jaxus.study import pipeline  # noqa: E402
 from jaxus.study.loop import make_closed_loop, make_loop_parts, run_parts, shard_parts  # noqa: E402
 
 S = 16
@@ -71,9 +73,24 @@ def main(out: str) -> None:
                                         scan_fn=fake_scan, feedbacks=FEEDBACKS),
                         mesh, compiler_options=FAST)
     res["split_sharded"] = sharding.cut_runs(sharding.to_host(run_parts(
-        parts, BOC.n_init, BOC.n_total, *placed)), 2, runs)
+        parts, BOC.n_total, *placed)), 2, runs)
     flat = {f"{k}/{i}": np.asarray(leaf) for k, tr in res.items()
             for i, leaf in enumerate(jax.tree.leaves(tr))}
+    # jaxus study's own BO-stage calls (pipeline._lower_evaluate / _lower_method / _run_method:
+    # the shared evaluate program, the method's parts, padding and cut) on the same 4 devices
+    cfg = study_config.preset("quick", image_size=S, physics_steps=5, n_steps=BOC.n_steps,
+                              n_init=BOC.n_init, n_candidates=BOC.n_candidates,
+                              n_starts=BOC.n_starts, ascent_steps=BOC.ascent_steps, runs=R,
+                              phantoms=("P0", "P2"), feedbacks=FEEDBACKS, qc_expectation=True)
+    assert pipeline.bo_config(cfg) == BOC, (pipeline.bo_config(cfg), BOC)
+    mesh4, placed4 = pipeline._place_inputs(cfg, variables, None, phantoms, args[0], devices=4)
+    ev = pipeline._compile_lowered(pipeline._lower_evaluate(cfg, (mc, ms), mesh4, placed4,
+                                                            scan_fn=fake_scan))
+    out_bo, _ = pipeline._run_method(
+        cfg, "rbf", placed4, ev, lambda *a: None, R,
+        lambda: pipeline._compile_lowered(pipeline._lower_method(
+            cfg, "rbf", (mc, ms), mesh4, placed4, ev["out"], scan_fn=fake_scan)))
+    flat.update({f"pipeline/{k}": v for k, v in out_bo.items()})
     np.savez(os.path.join(out, "result.npz"), **flat)
     with open(os.path.join(out, "sharding.json"), "w") as f:
         json.dump({"leaves": [jax.tree_util.keystr(p) for p, _ in

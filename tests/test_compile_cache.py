@@ -144,8 +144,15 @@ def test_report_timing_lines_say_cold_or_warm():
                           "compile_ahead": {"threads": 2, "programs": ["rbf", "gt"],
                                             "compile_wall_s": 3.0, "sum_compile_s": 5.0}})
     assert ahead == ["bo rbf: compile 1.0 s; 1 runs in 1.0 s",
-                     "compiled ahead on 2 threads: 2 programs (rbf, gt) in 3.0 s of wall time "
+                     "compiled ahead on 2 threads: rbf, gt in 3.0 s of wall time "
                      "(one after the other: 5.0 s)"]
+    # the shared evaluate program: its own line, cold or warm, no runs
+    ev = timing_lines({"evaluate": {"compile_s": 3.0, "trace_lower_s": 1.0, "xla_compile_s": 2.0,
+                                    "compile_cache": "miss"},
+                       "rbf": {"compile_s": 1.0, "run_s": 1.0, "runs": 1}})
+    assert ev[0] == ("bo evaluate (simulator + estimators, one program for every method): cold "
+                     "compile 3.0 s = trace+lower 1.0 + XLA 2.0")
+    assert ev[1].startswith("bo rbf: compile 1.0 s")
 
 
 def test_exported_program_loads_without_tracing_and_keys_follow_the_program(cache, monkeypatch):

@@ -46,6 +46,7 @@ def four_devices(tmp_path_factory):
     res = {name: {leaf: z[f"{name}/{i}"] for i, leaf in enumerate(info["leaves"])}
            for name in ("one_device", "sharded", "sharded_padded", "sharded_other_padding",
                         "split_sharded")}
+    res["pipeline"] = {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("pipeline/")}
     return info, res
 
 
@@ -92,6 +93,23 @@ def test_sharded_host_driven_parts_equal_the_sharded_scan(four_devices):
     _, res = four_devices
     for leaf, a in res["sharded"].items():
         np.testing.assert_array_equal(res["split_sharded"][leaf], a, err_msg=leaf)
+
+
+def test_study_bo_stage_calls_on_four_devices(four_devices):
+    # pipeline._run_method with the shared evaluate program and the method's parts (compiled with
+    # XLA's default options, the others at -O0): the 6 real runs come back, padding cut; the design
+    # and the first BO step agree to float32 rounding of a differently optimised program
+    _, res = four_devices
+    pl, sh = res["pipeline"], res["split_sharded"]
+    assert pl["poses"].shape == sh[".poses"].shape and pl["q"].shape[2] == 6
+    np.testing.assert_allclose(pl["poses"][..., :N_INIT, :], sh[".poses"][..., :N_INIT, :],
+                               rtol=1e-6, atol=1e-6)
+    head = N_INIT + 1
+    np.testing.assert_allclose(pl["poses"][..., :head, :], sh[".poses"][..., :head, :],
+                               rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(pl["q"][..., :head], sh[".qualities"][..., :head], atol=1e-5)
+    np.testing.assert_array_equal(pl["n_ei_fallbacks"], sh[".n_ei_fallbacks"])
+    assert pl["gt"].shape == pl["q"].shape and np.all(np.isfinite(pl["gt"]))
 
 
 def test_padding_does_not_change_the_real_runs(four_devices):

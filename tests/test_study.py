@@ -173,7 +173,7 @@ def test_host_driven_parts_equal_the_one_scan_program(loop):
     mc, ms = loop["models"]
     parts = make_loop_parts(SC, BOC, "rbf", mc, ms, expectation=True, scan_fn=fake_scan)
     jitted = type(parts)(*(jax.jit(f, compiler_options=FAST) for f in parts))
-    tr = run_parts(jitted, BOC.n_init, BOC.n_total, loop["keys"], loop["phantoms"],
+    tr = run_parts(jitted, BOC.n_total, loop["keys"], loop["phantoms"],
                    loop["variables"], None)
     jax.tree.map(np.testing.assert_array_equal, tr, loop["trace"])
     # a wrong order of design and BO steps would show: the steps' poses are not the design's
@@ -466,7 +466,7 @@ def test_each_method_runs_once_across_studies(tmp_path, monkeypatch):
     # hold each method's own arrays in the study's order
     calls = []
 
-    def fake_run(config, method, placed, evaluate, log, runs, program):
+    def fake_run(config, method, placed, evaluate, log, runs, program, cache_before=None):
         calls.append(method)
         prep = program()
         assert prep["method"] == method  # the program of this very method

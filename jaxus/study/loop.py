@@ -249,15 +249,18 @@ def make_loop_parts(scan_config: ScanConfig, bo_config: bo.BOConfig, method: str
     return LoopParts(init, acquire, evaluate, update, finish)
 
 
-def run_parts(parts: LoopParts, n_init: int, n_total: int, keys, phantoms, variables, dk_params):
+def run_parts(parts: LoopParts, n_total: int, keys, phantoms, variables, dk_params):
     """The closed loop driven from Python: :attr:`LoopParts.init`, then ``n_total`` evaluations
-    (the design's ``n_init`` first, then acquire), each followed by update, then finish.
+    (the design's first, then acquire), each followed by update, then finish.
 
     ``parts`` may hold jitted or compiled programs (each called with the outputs of the one
-    before, so compiled programs need matching shardings: :func:`jaxus.sharding.shard_runs`
-    gives them). Returns what :func:`make_closed_loop`'s program returns for the same arguments.
+    before, so compiled programs need matching shardings: :func:`shard_parts` gives them).
+    Returns what :func:`make_closed_loop`'s program returns for the same arguments.
     """
     states, design, design_steps = parts.init(keys, dk_params)
+    n_init = len(design_steps)
+    if n_total < n_init:
+        raise ValueError(f"n_total={n_total} is smaller than the design's {n_init} points")
     q0, poses, qs, params, truths = [], [], [], [], []
     for i in range(n_total):
         if i < n_init:
@@ -270,6 +273,11 @@ def run_parts(parts: LoopParts, n_init: int, n_total: int, keys, phantoms, varia
         (q0 if i < n_init else qs).append(q)
         truths.append(truth)
         states = parts.update(states, pose, q, dk_params)
+    if not poses:  # no BO steps: empty step axes (finish takes leaves with the step axis first)
+        def none(a):
+            return jnp.zeros((0,) + a.shape, a.dtype)
+
+        poses, qs, params = none(design_steps[0]), none(q0[0]), jax.tree.map(none, states.params)
     return parts.finish(states, design, q0, poses, qs, params,
                         None if truths[0] is None else truths, dk_params)
 

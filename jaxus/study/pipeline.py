@@ -345,7 +345,6 @@ _TRACE_FIELDS = ("poses", "q", "best_so_far", "gt", "gt_grade", "n_nonfinite", "
 
 
 EVALUATE = "evaluate"  # the shared program's name beside the methods' in compile_ahead
-_N_POSE = 6
 
 
 def _lower_part(fn, args, in_axes, mesh, key: str):
@@ -373,8 +372,10 @@ def _lower_part(fn, args, in_axes, mesh, key: str):
 
 def _how(outcomes: list[str]) -> str:
     """One exported-program outcome for several programs: "miss" if any was exported now, "hit"
-    if all were loaded, else "off"."""
-    return "miss" if "miss" in outcomes else "hit" if set(outcomes) == {"hit"} else "off"
+    if all were loaded, "partly" if some were loaded and the rest not exportable, else "off"."""
+    if "miss" in outcomes:
+        return "miss"
+    return "hit" if set(outcomes) == {"hit"} else "partly" if "hit" in outcomes else "off"
 
 
 def _place_inputs(config: StudyConfig, variables, dk_params, phantoms, keys, devices=None):
@@ -387,20 +388,25 @@ def _place_inputs(config: StudyConfig, variables, dk_params, phantoms, keys, dev
     return mesh, args
 
 
-def _lower_evaluate(config: StudyConfig, models, mesh, placed, cache_key: str = "") -> dict:
+def _lower_evaluate(config: StudyConfig, models, mesh, placed, cache_key: str = "",
+                    scan_fn=None) -> dict:
     """Trace and lower the closed loop's evaluate program (MJX scan, estimators, force gate; see
     ``jaxus.study.loop.make_evaluate``), shared by every method: a dict with ``lowered``, ``how``,
-    ``out`` (its outputs, abstract) and ``trace_lower_s``."""
+    ``out`` (its outputs, abstract) and ``trace_lower_s``. ``scan_fn``: the simulator (default
+    ``jaxus.phantom.scan``; tests pass a cheap stand-in)."""
     from jaxus import sharding
+    from jaxus.phantom import scan
     from jaxus.study.loop import RUN_AXES, make_evaluate
 
+    scan_fn = scan if scan_fn is None else scan_fn
     mc, ms = models
     keys, phantoms, variables, _ = placed
     F, P, R = keys.shape[:3]
-    poses = jax.ShapeDtypeStruct((F, P, R, _N_POSE), jnp.dtype(bo_config(config).dtype),
+    bc = bo_config(config)
+    poses = jax.ShapeDtypeStruct((F, P, R, bc.box.dim), jnp.dtype(bc.dtype),
                                  sharding=sharding.run_sharding(mesh, 2))
-    fn = make_evaluate(scan_config(config), mc, ms, config.qc_expectation, feedbacks=config.feedbacks,
-                       with_ground_truth=True, dtype=bo_config(config).dtype)
+    fn = make_evaluate(scan_config(config), mc, ms, config.qc_expectation, scan_fn,
+                       feedbacks=config.feedbacks, with_ground_truth=True, dtype=bc.dtype)
     if jax.process_count() > 1:
         cache_key = ""  # several processes: no exported-program cache (single-process only)
     t0 = time.perf_counter()
@@ -411,12 +417,14 @@ def _lower_evaluate(config: StudyConfig, models, mesh, placed, cache_key: str = 
 
 
 def _lower_method(config: StudyConfig, method: str, models, mesh, placed, evaluated,
-                  cache_key: str = "") -> dict:
+                  cache_key: str = "", scan_fn=None) -> dict:
     """Trace and lower one method's programs of the host-driven closed loop (``init``,
     ``acquire``, ``update``, ``finish`` of ``jaxus.study.loop.make_loop_parts``; the shared
     evaluate program is :func:`_lower_evaluate`'s, whose abstract outputs are ``evaluated``): a
-    dict with ``lowered`` ({part: Lowered}), ``how`` and ``trace_lower_s``."""
+    dict with ``lowered`` ({part: Lowered}), ``how`` and ``trace_lower_s``. ``scan_fn``: as
+    for :func:`_lower_evaluate` (the method's parts do not call it)."""
     from jaxus import bo
+    from jaxus.phantom import scan
     from jaxus.study.loop import RUN_AXES, make_loop_parts
 
     mc, ms = models
@@ -424,8 +432,8 @@ def _lower_method(config: StudyConfig, method: str, models, mesh, placed, evalua
     if method not in bo.DEEP_KERNELS:
         dk = None
     parts = make_loop_parts(scan_config(config), bo_config(config), method, mc, ms,
-                            config.qc_expectation, feedbacks=config.feedbacks,
-                            with_ground_truth=True)
+                            config.qc_expectation, scan if scan_fn is None else scan_fn,
+                            feedbacks=config.feedbacks, with_ground_truth=True)
     if jax.process_count() > 1:
         cache_key = ""
     t0 = time.perf_counter()
@@ -474,7 +482,8 @@ def compile_ahead(lower: Callable[[str], dict], names: list[str], workers: int) 
 
 
 def _run_method(config: StudyConfig, method: str, placed, evaluate: dict, log: Callable,
-                runs: int, program: Callable[[], dict]) -> tuple[dict, dict]:
+                runs: int, program: Callable[[], dict],
+                cache_before: dict | None = None) -> tuple[dict, dict]:
     """One method's closed-loop runs and the ground truth of every pose (the simulator's label
     of each evaluated image, from the evaluate program): ``({field: (F, P, R, ...) array},
     timing)``.
@@ -483,8 +492,12 @@ def _run_method(config: StudyConfig, method: str, placed, evaluate: dict, log: C
     devices; the padding is cut off here, leaving ``runs``). ``evaluate``: the compiled shared
     program (:func:`_compile_lowered` of :func:`_lower_evaluate`). ``program``: returns this
     method's compiled parts (:func:`compile_ahead`'s future's ``result``, or a compile here).
-    The loop is ``jaxus.study.loop.run_parts``: 5 + 50 evaluations driven from Python, each
-    part one executable, so the simulator and estimators are compiled once per study."""
+    ``cache_before``: ``compile_cache.stats()`` before the programs compiled ahead (their cache
+    counters overlap; the outcome is then the stage's so far: "hit" means at least one hit).
+    The loop is ``jaxus.study.loop.run_parts``: the n_init + n_steps evaluations driven from
+    Python, each part one executable, so the simulator and estimators are compiled once per
+    study. ``timing``'s compile fields are this method's four programs (the evaluate program has
+    its own entry in the stage's timing.json)."""
     from jaxus import bo, compile_cache, sharding
     from jaxus.study.loop import LoopParts, run_parts
 
@@ -500,16 +513,16 @@ def _run_method(config: StudyConfig, method: str, placed, evaluate: dict, log: C
     parts = LoopParts(init=c["init"], acquire=c["acquire"], evaluate=evaluate["compiled"],
                       update=c["update"], finish=c["finish"])
     t2 = time.perf_counter()
-    tr, (gq, gg) = jax.block_until_ready(run_parts(parts, config.n_init, config.n_init
-                                                   + config.n_steps, keys, phantoms, variables, dk))
+    tr, (gq, gg) = jax.block_until_ready(run_parts(parts, config.n_init + config.n_steps, keys,
+                                                   phantoms, variables, dk))
     t3 = time.perf_counter()
     tr, gq, gg = sharding.cut_runs(sharding.to_host((tr, gq, gg)), 2, runs)
     n_dev = evaluate["mesh"].devices.size
-    cache = _cache_outcome(hits if not prep.get("ahead") else {"hits": 0, "misses": 0},
+    cache = _cache_outcome(cache_before if prep.get("ahead") and cache_before else hits,
                            compile_cache.stats())
     how = prep["how"]
     exp_words = {"hit": "programs loaded, not traced", "miss": "programs exported",
-                 "off": "not exported"}[how]
+                 "partly": "programs partly loaded", "off": "not exported"}[how]
     compile_s = prep["trace_lower_s"] + prep["xla_compile_s"]
     ahead = f"; compiled ahead, waited {wait_s:.1f} s" if prep.get("ahead") else ""
     log(f"bo {method}: compile {compile_s:.1f} s (trace+lower {prep['trace_lower_s']:.1f} s, "
@@ -544,7 +557,7 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=
     accelerator (default 1) each compiles just before it runs."""
     from tqdm import tqdm
 
-    from jaxus import bo, deep_kernel
+    from jaxus import bo, compile_cache, deep_kernel
     from jaxus.phantom import PHANTOMS, stack_phantoms
 
     mc, ms, variables = _load_iqes(inputs["iqe"])
@@ -580,7 +593,8 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=
 
     if compile_threads is None:  # XLA:CPU compiles on one thread: overlap them on a CPU
         compile_threads = (os.cpu_count() or 1) if jax.default_backend() == "cpu" else 1
-    names = [EVALUATE] + todo if todo else []
+    names = [EVALUATE] + todo if todo else []  # evaluate first: the methods' lowering needs it
+    cache_before = compile_cache.stats()
     t_compile = time.perf_counter()
     ahead = (compile_ahead(lower, names, min(compile_threads, len(names)))
              if compile_threads > 1 and names else {})
@@ -588,13 +602,15 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=
     if todo:
         prep = ahead[EVALUATE].result() if ahead else _compile_lowered(lower(EVALUATE))
         evaluate = prep
+        cache = _cache_outcome(cache_before, compile_cache.stats())
         timing[EVALUATE] = {"compile_s": prep["trace_lower_s"] + prep["xla_compile_s"],
                             "trace_lower_s": prep["trace_lower_s"],
-                            "xla_compile_s": prep["xla_compile_s"],
+                            "xla_compile_s": prep["xla_compile_s"], "compile_cache": cache,
                             "exported_program": prep["how"]}
         log(f"bo {EVALUATE} (simulator + estimators, one program for every method): compile "
             f"{timing[EVALUATE]['compile_s']:.1f} s (trace+lower {prep['trace_lower_s']:.1f} s, "
-            f"XLA {prep['xla_compile_s']:.1f} s)")
+            f"XLA {prep['xla_compile_s']:.1f} s, {_CACHE_WORDS[cache]}"
+            + ("; counted with the programs compiled beside it" if ahead else "") + ")")
     for method in tqdm(config.methods, desc="bo", unit="method", disable=not writer):
         md = dirs[method]
         if method not in todo:
@@ -608,7 +624,7 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=
         else:
             program = (lambda m: lambda: _compile_lowered(lower(m)))(method)
         results[method], timing[method] = _run_method(config, method, placed, evaluate, log, R,
-                                                      program)
+                                                      program, cache_before)
         if not writer:
             continue
         md.mkdir(parents=True, exist_ok=True)

@@ -364,8 +364,8 @@ def timing_lines(bo_timing: dict) -> list[str]:
             continue
         if method == "evaluate":  # the shared simulator + estimators program (no runs of its own)
             lines.append(f"bo evaluate (simulator + estimators, one program for every method): "
-                         f"compile {t['compile_s']:.1f} s = trace+lower {t['trace_lower_s']:.1f} + "
-                         f"XLA {t['xla_compile_s']:.1f}")
+                         f"{words.get(t.get('compile_cache'), 'compile')} {t['compile_s']:.1f} s = "
+                         f"trace+lower {t['trace_lower_s']:.1f} + XLA {t['xla_compile_s']:.1f}")
             continue
         kind = words.get(t.get("compile_cache"), "compile")
         if t.get("cached"):
@@ -378,8 +378,8 @@ def timing_lines(bo_timing: dict) -> list[str]:
         lines.append(f"ground-truth re-scan (compile + run): {bo_timing['ground_truth_s']:.1f} s")
     if "compile_ahead" in bo_timing:
         a = bo_timing["compile_ahead"]
-        lines.append(f"compiled ahead on {a['threads']} threads: {len(a['programs'])} programs "
-                     f"({', '.join(a['programs'])}) in {a['compile_wall_s']:.1f} s of wall time "
+        lines.append(f"compiled ahead on {a['threads']} threads: {', '.join(a['programs'])} "
+                     f"in {a['compile_wall_s']:.1f} s of wall time "
                      f"(one after the other: {a['sum_compile_s']:.1f} s)")
     return lines
 
