@@ -93,7 +93,7 @@ def bench_parts(args, ctx, study_args, cache_dir):
     keys, phantoms, variables, dk = study_args
     # one device unless --devices (0: all), as the one-scan path
     n_dev = 1 if args.devices is None else (None if args.devices == 0 else args.devices)
-    mesh, placed = pipeline._place_inputs(cfg, variables, dk, phantoms, keys, devices=n_dev)
+    mesh, placed = pipeline._place_inputs(variables, dk, phantoms, keys, devices=n_dev)
     key = ""
     if cache_dir is not None and not args.no_exported:
         key = (f"bench-parts:{args.preset}:{args.kernel}:{args.steps}:{args.settle}:"
@@ -135,8 +135,7 @@ def bench_parts(args, ctx, study_args, cache_dir):
     parts = LoopParts(init=c["init"], acquire=c["acquire"], evaluate=ev["compiled"],
                       update=c["update"], finish=c["finish"])
     _, ph, var, dkp = placed
-    if args.kernel not in bo.DEEP_KERNELS:
-        dkp = None
+    dkp = pipeline._method_dk(args.kernel, dkp)
     times, tr = [], None
     for _ in range(args.repeats):
         t2 = time.perf_counter()
@@ -200,19 +199,8 @@ def main(argv=None):
               f"{ct['trace_s']:.1f}, XLA {ct['compile_s']:.1f}: evaluate {ct['evaluate']}, "
               f"{args.kernel} {ct['method']}; persistent cache {cache_dir}: {ct['cache_hits']} "
               f"hits, {ct['cache_misses']} misses)", flush=True)
-        F, P = keys.shape[:2]
-        res = {"device": jax.devices()[0].device_kind, "jax": jax.__version__,
-               "kernel": args.kernel, "preset": args.preset, "runs": F * P * args.runs,
-               "steps": args.steps, "program": "parts", "devices": ct["devices"],
-               "padded_runs": ct["padded_runs"], "dtype": info["iqe_dtype"],
-               "settle": args.settle, "compile_s": ct["total_s"], "compile": ct,
-               "cache_dir": cache_dir, "run_s": times,
-               "finite": None if tr is None else bool(jnp.all(jnp.isfinite(tr.qualities))),
-               "peak_bytes": (jax.devices()[0].memory_stats() or {}).get("peak_bytes_in_use")}
-        emit(res)
-        if args.out:
-            with open(args.out, "w") as f:
-                json.dump(res, f, indent=2)
+        _finish(args, info, keys, ct, times, tr, cache_dir, program="parts",
+                devices=ct["devices"], padded_runs=ct["padded_runs"])
         return
     n_dev = len(jax.devices()) if args.devices == 0 else args.devices
     if args.devices is not None:  # sharded: the run axis split over n_dev devices
@@ -245,10 +233,16 @@ def main(argv=None):
         tr = jax.block_until_ready(compiled(keys, phantoms, variables, dk_params))
         times.append(time.perf_counter() - t2)
     F, P = keys.shape[:2]
+    _finish(args, info, keys, ct, times, tr, cache_dir,
+            devices=1 if args.devices is None else n_dev, padded_runs=F * P * keys.shape[2],
+            simulator=args.simulator)
+
+
+def _finish(args, info, keys, ct, times, tr, cache_dir, **fields):
+    """The result line (and ``--out`` JSON) of one benchmark run: ``fields`` say how it ran."""
+    F, P = keys.shape[:2]
     res = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "kernel": args.kernel,
-           "preset": args.preset, "runs": F * P * args.runs, "steps": args.steps,
-           "devices": 1 if args.devices is None else n_dev, "padded_runs": F * P * keys.shape[2],
-           "simulator": args.simulator,
+           "preset": args.preset, "runs": F * P * args.runs, "steps": args.steps, **fields,
            "dtype": info["iqe_dtype"], "settle": args.settle,
            "compile_s": ct["total_s"], "compile": ct, "cache_dir": cache_dir, "run_s": times,
            "finite": None if tr is None else bool(jnp.all(jnp.isfinite(tr.qualities))),
@@ -257,7 +251,6 @@ def main(argv=None):
     if args.out:
         with open(args.out, "w") as f:
             json.dump(res, f, indent=2)
-
 
 if __name__ == "__main__":
     main()

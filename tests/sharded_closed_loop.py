@@ -83,7 +83,7 @@ def main(out: str) -> None:
                               n_starts=BOC.n_starts, ascent_steps=BOC.ascent_steps, runs=R,
                               phantoms=("P0", "P2"), feedbacks=FEEDBACKS, qc_expectation=True)
     assert pipeline.bo_config(cfg) == BOC, (pipeline.bo_config(cfg), BOC)
-    mesh4, placed4 = pipeline._place_inputs(cfg, variables, None, phantoms, args[0], devices=4)
+    mesh4, placed4 = pipeline._place_inputs(variables, None, phantoms, args[0], devices=4)
     ev = pipeline._compile_lowered(pipeline._lower_evaluate(cfg, (mc, ms), mesh4, placed4,
                                                             scan_fn=fake_scan))
     out_bo, _ = pipeline._run_method(

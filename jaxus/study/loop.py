@@ -146,9 +146,7 @@ def shard_parts(parts: LoopParts, mesh, **jit_kwargs) -> LoopParts:
                        for fn, axes in zip(parts, RUN_AXES, strict=True)))
 
 
-def _check_names(method: str, feedbacks: tuple[str, ...]) -> None:
-    if method not in bo.METHOD_NAMES:
-        raise ValueError(f"method must be one of {bo.METHOD_NAMES}, got {method!r}")
+def _check_feedbacks(feedbacks: tuple[str, ...]) -> None:
     if unknown := sorted(set(feedbacks) - set(FEEDBACKS)):
         raise ValueError(f"feedback must be one of {FEEDBACKS}, got {unknown}")
 
@@ -158,8 +156,7 @@ def make_evaluate(scan_config: ScanConfig, qc_model, qs_model, expectation: bool
                   with_ground_truth: bool = False, dtype="float32"):
     """:attr:`LoopParts.evaluate`: ``(poses (F, P, R, d), phantoms (P,), variables) -> (q (F, P,
     R), truth)``, q in ``dtype`` (the BO's). Arguments as in :func:`make_closed_loop`."""
-    if unknown := sorted(set(feedbacks) - set(FEEDBACKS)):
-        raise ValueError(f"feedback must be one of {FEEDBACKS}, got {unknown}")
+    _check_feedbacks(feedbacks)
     dtype = jnp.dtype(dtype)
     # (P,) phantoms × (P, F·R) poses: two vmap levels, not three (each level re-batches the
     # whole simulator, the biggest traced function); the phantom-only work stays per phantom
@@ -207,7 +204,9 @@ def make_loop_parts(scan_config: ScanConfig, bo_config: bo.BOConfig, method: str
     :func:`make_closed_loop` scans them in one program; :func:`run_parts` calls them from a host
     loop, where each part is compiled on its own, so a study compiles the simulator and the
     estimators (``evaluate``, the biggest part) once for all of its methods."""
-    _check_names(method, feedbacks)
+    if method not in bo.METHOD_NAMES:
+        raise ValueError(f"method must be one of {bo.METHOD_NAMES}, got {method!r}")
+    _check_feedbacks(feedbacks)
     deep = method in bo.DEEP_KERNELS
     base = dataclasses.replace(bo_config, deep_kernel_params=None)
     plain = bo.method_config(method, base) if not deep else None

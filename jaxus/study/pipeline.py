@@ -351,10 +351,13 @@ def _lower_part(fn, args, in_axes, mesh, key: str):
     """Shard ``fn``'s run axis over ``mesh`` (axis 2 of every output), trace and lower it for
     ``args`` (arrays or ``jax.ShapeDtypeStruct``): ``(lowered, how, out)`` with ``how`` the
     exported-program outcome ("hit" | "miss" | "off", :func:`jaxus.compile_cache.exported`
-    under ``key``; "" = off) and ``out`` the outputs as ``ShapeDtypeStruct``s placed as the
-    program places them (the next part's arguments)."""
+    under ``key``; "" = off, as with several processes: the exported-program cache is
+    single-process only) and ``out`` the outputs as ``ShapeDtypeStruct``s placed as the program
+    places them (the next part's arguments)."""
     from jaxus import compile_cache, sharding
 
+    if jax.process_count() > 1:
+        key = ""
     base = sharding.shard_runs(fn, mesh, in_axes, out_axis=2)
     call, how = compile_cache.exported(base, args, key=key) if key else (base, "off")
     try:
@@ -378,7 +381,7 @@ def _how(outcomes: list[str]) -> str:
     return "hit" if set(outcomes) == {"hit"} else "partly" if "hit" in outcomes else "off"
 
 
-def _place_inputs(config: StudyConfig, variables, dk_params, phantoms, keys, devices=None):
+def _place_inputs(variables, dk_params, phantoms, keys, devices=None):
     """``(mesh, (keys, phantoms, variables, dk_params) placed on it)``: the run axis R of the keys
     split over ``devices`` (``jaxus.sharding.run_mesh``), padded to a multiple of their number."""
     from jaxus import sharding
@@ -386,6 +389,13 @@ def _place_inputs(config: StudyConfig, variables, dk_params, phantoms, keys, dev
     mesh = sharding.run_mesh(devices)
     args, _ = sharding.prepare((keys, phantoms, variables, dk_params), (2, None, None, None), mesh)
     return mesh, args
+
+
+def _method_dk(method: str, dk_params):
+    """φ_D's parameters for a Deep Kernel method; None for the others (their programs take none)."""
+    from jaxus import bo
+
+    return dk_params if method in bo.DEEP_KERNELS else None
 
 
 def _lower_evaluate(config: StudyConfig, models, mesh, placed, cache_key: str = "",
@@ -407,8 +417,6 @@ def _lower_evaluate(config: StudyConfig, models, mesh, placed, cache_key: str = 
                                  sharding=sharding.run_sharding(mesh, 2))
     fn = make_evaluate(scan_config(config), mc, ms, config.qc_expectation, scan_fn,
                        feedbacks=config.feedbacks, with_ground_truth=True, dtype=bc.dtype)
-    if jax.process_count() > 1:
-        cache_key = ""  # several processes: no exported-program cache (single-process only)
     t0 = time.perf_counter()
     lowered, how, out = _lower_part(fn, (poses, phantoms, variables), RUN_AXES.evaluate, mesh,
                                     f"study-eval:{cache_key}" if cache_key else "")
@@ -423,19 +431,15 @@ def _lower_method(config: StudyConfig, method: str, models, mesh, placed, evalua
     evaluate program is :func:`_lower_evaluate`'s, whose abstract outputs are ``evaluated``): a
     dict with ``lowered`` ({part: Lowered}), ``how`` and ``trace_lower_s``. ``scan_fn``: as
     for :func:`_lower_evaluate` (the method's parts do not call it)."""
-    from jaxus import bo
     from jaxus.phantom import scan
     from jaxus.study.loop import RUN_AXES, make_loop_parts
 
     mc, ms = models
     keys, _, _, dk = placed
-    if method not in bo.DEEP_KERNELS:
-        dk = None
+    dk = _method_dk(method, dk)
     parts = make_loop_parts(scan_config(config), bo_config(config), method, mc, ms,
                             config.qc_expectation, scan if scan_fn is None else scan_fn,
                             feedbacks=config.feedbacks, with_ground_truth=True)
-    if jax.process_count() > 1:
-        cache_key = ""
     t0 = time.perf_counter()
     lowered, hows = {}, []
 
@@ -498,12 +502,11 @@ def _run_method(config: StudyConfig, method: str, placed, evaluate: dict, log: C
     Python, each part one executable, so the simulator and estimators are compiled once per
     study. ``timing``'s compile fields are this method's four programs (the evaluate program has
     its own entry in the stage's timing.json)."""
-    from jaxus import bo, compile_cache, sharding
+    from jaxus import compile_cache, sharding
     from jaxus.study.loop import LoopParts, run_parts
 
     keys, phantoms, variables, dk = placed
-    if method not in bo.DEEP_KERNELS:
-        dk = None
+    dk = _method_dk(method, dk)
     F, P = keys.shape[:2]
     hits = compile_cache.stats()
     t_wait = time.perf_counter()
@@ -580,7 +583,7 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=
 
     mesh = placed = None
     if todo:
-        mesh, placed = _place_inputs(config, variables, dk_params, phantoms, keys, **dev_kw)
+        mesh, placed = _place_inputs(variables, dk_params, phantoms, keys, **dev_kw)
     lowered_evaluate = {}
 
     def lower(name):
