@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The parts of the device jobs (gpu_s8.sh, gpu_s8a.sh), sourced, not run: `source gpu_parts.sh OUT`
+# The parts of the device jobs (gpu_s8a.sh, gpu_s9*.sh), sourced, not run: `source gpu_parts.sh OUT`
 # makes OUT/{A,B,C,D}, writes OUT/machine.txt and defines one function per part, each writing its
 # JSON and log under OUT and a line to OUT/timeline.txt as it finishes.
 #   part_a1 [REPEATS]  10 000 GP-EI runs x 50 steps (bench_botorch.py --parts jaxus --sizes 10000),

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Session 8's short device job (~12 min): the world-independent measurements of issues 12 and 14,
 # each alone on the GPU (the parts: experiments/gpu_parts.sh): A1 (twice timed), D1, D2, A2.
-# gpu_s8.sh has these and the paper study and Tables I/II.
+# gpu_s9.sh has most of these and the paper and baselines studies and Tables I/II.
 # Usage: bash experiments/device_job.sh start 'bash experiments/gpu_s8a.sh /tmp/job/out' wait 540
 set -u
 source "$(dirname "$0")/gpu_parts.sh" "${1:?output dir}"
