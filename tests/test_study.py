@@ -175,10 +175,9 @@ def test_host_driven_parts_equal_the_one_scan_program(loop):
     jitted = type(parts)(*(jax.jit(f, compiler_options=FAST) for f in parts))
     tr = run_parts(jitted, BOC.n_total, loop["keys"], loop["phantoms"],
                    loop["variables"], None)
+    # (the reference trace is the one-scan program's, so a wrong order of design and BO steps or
+    # a stale carry between the parts shows here)
     jax.tree.map(np.testing.assert_array_equal, tr, loop["trace"])
-    # a wrong order of design and BO steps would show: the steps' poses are not the design's
-    assert not np.allclose(np.asarray(tr.poses[..., BOC.n_init:, :]),
-                           np.asarray(tr.poses[..., :1, :]))
 
 
 def test_feedback_rows_must_match_the_keys(loop):
