@@ -37,6 +37,7 @@ from jaxus.phantom.dataset import (
     sample_balanced,
     write_dataset,
 )
+from jaxus.study.loop import make_ground_truth
 
 CFG = ScanConfig(image_size=(48, 48))
 BATCH = 100  # every batched scan in this file has this shape (one compile)
@@ -485,6 +486,22 @@ def test_vmap_equals_python_loop(lhs_scans):
         np.testing.assert_array_equal(scans["P1"].mask[i], one.mask)
         np.testing.assert_allclose(scans["P1"].quality[i], one.quality, atol=1e-5)
         np.testing.assert_allclose(scans["P1"].force[i], one.force, rtol=1e-4)
+
+
+def test_ground_truth_labels_poses_like_scan(lhs_scans):
+    # make_ground_truth re-labels (phantom, pose) pairs in padded lax.map blocks: 7 pairs over 2
+    # blocks of 4 (one pad), phantoms mixed, must give each pose's own scan label
+    poses, scans = lhs_scans
+    index = np.array([0, 2, 1, 0, 2, 2, 1])
+    rows = np.array([3, 11, 10, 4, 10, 3, 26])  # grades 5, 3, 3, 4, 2, 4, 4 (and row 3 twice)
+    gt = make_ground_truth(CFG, chunk=4)
+    quality, grade = gt(stack_phantoms([PHANTOMS[n] for n in NAMES]), jnp.asarray(index),
+                        jnp.asarray(poses[rows], jnp.float32))
+    want_q = np.array([scans[NAMES[i]].quality[r] for i, r in zip(index, rows, strict=True)])
+    want_g = np.array([scans[NAMES[i]].grade[r] for i, r in zip(index, rows, strict=True)])
+    assert quality.shape == grade.shape == (7,)
+    np.testing.assert_allclose(np.asarray(quality), want_q, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(grade), want_g)
 
 
 def test_bad_input_raises():
