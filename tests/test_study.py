@@ -195,7 +195,7 @@ def test_programs_compiled_ahead_on_threads_equal_sequential_compiles(loop):
 
     def lower(method):
         study = make_closed_loop(SC, BOC, method, mc, ms, expectation=True, scan_fn=fake_scan)
-        return {"lowered": jax.jit(study).trace(*args).lower()}
+        return {"lowered": jax.jit(study, compiler_options=FAST).trace(*args).lower()}
 
     ahead = pipeline.compile_ahead(lower, ["random", "rbf"], workers=2)
     for method, fut in ahead.items():
