@@ -1,11 +1,14 @@
-"""Shared test helpers: dtype-aware tolerances (as in tinygp's test utilities)."""
+"""Shared test helpers: dtype-aware tolerances (as in tinygp's test utilities), the simulator's
+analytic stand-in, and an independent statement of the robot's safety rules."""
 
+import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxus import space
 from jaxus.phantom import grade_of
 
 
@@ -36,3 +39,21 @@ def fake_scan(phantom, pose, config):
     img = jnp.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / 0.03) * (0.3 + pose[2] / 25.0)
     q = jnp.clip(jnp.max(img) / 1.1, 0.0, 1.0)
     return FakeScan(img.astype(jnp.float32), pose[2], q, grade_of(q, jnp.bool_(True)))
+
+
+def naive_allowed(p, prev, limits) -> bool:
+    """An independent statement of the robot's rules (region A written out from ``space.REGION``,
+    not ``SafetyLimits``' own checks): finite, inside region A, 0 < f_z <= ``limits.max_force``, and
+    within ``limits.max_step`` of the previous pose on every axis."""
+    low, high = space.REGION.low, space.REGION.high
+    p = [float(v) for v in p]
+    for i in range(6):
+        if not math.isfinite(p[i]) or p[i] < low[i] or p[i] > high[i]:
+            return False
+    if not (0 < p[2] <= limits.max_force):
+        return False
+    if prev is not None and limits.max_step is not None:
+        for i in range(6):
+            if abs(p[i] - float(prev[i])) > limits.max_step[i] + 1e-9:
+                return False
+    return True

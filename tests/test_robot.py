@@ -8,6 +8,7 @@ import time
 import jax
 import numpy as np
 import pytest
+from helpers import naive_allowed  # tests/, on the path via conftest.py
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -28,33 +29,33 @@ LOW, HIGH = space.REGION.low, space.REGION.high
 STEP = np.array([0.01, 0.01, 4.0, 0.1, 0.1, 0.2])
 
 
-def naive_allowed(p, prev, limits: SafetyLimits) -> bool:
-    """An independent statement of the rules: finite, inside region A, 0 < f_z <= max force, and
-    within max_step of the previous pose on every axis."""
-    p = [float(v) for v in p]
-    for i in range(6):
-        if not math.isfinite(p[i]) or p[i] < LOW[i] or p[i] > HIGH[i]:
-            return False
-    if not (0 < p[2] <= limits.max_force):
-        return False
-    if prev is not None and limits.max_step is not None:
-        for i in range(6):
-            if abs(p[i] - float(prev[i])) > limits.max_step[i] + 1e-9:
-                return False
-    return True
-
-
 coord = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64),
                   st.floats(-0.1, 0.1), st.floats(-1, 30))
-pose_st = st.lists(coord, min_size=6, max_size=6)
+wild_st = st.lists(coord, min_size=6, max_size=6)  # almost never allowed: six coordinates at once
 inside_st = st.tuples(*[st.floats(float(a), float(b)) for a, b in zip(LOW, HIGH, strict=True)])
+step_st = st.tuples(*[st.floats(-1.3 * s, 1.3 * s) for s in STEP])  # some steps too large
+
+
+def _pose_near(prev):
+    """Poses that exercise every rule: wild ones, ones inside region A, and steps from ``prev``."""
+    base = np.array([0.0, 0.0, 10.0, 0.0, 0.0, 0.0]) if prev is None else np.asarray(prev)
+    return st.one_of(wild_st, inside_st.map(list), step_st.map(lambda d: list(base + np.asarray(d))))
+
+
+pose_prev_st = st.one_of(st.none(), inside_st).flatmap(
+    lambda prev: st.tuples(_pose_near(prev), st.just(prev)))
+pose_st = _pose_near(None)
+_GATE = {"allowed": 0, "refused": 0, "step_refused": 0}  # the properties below are not vacuous
 
 
 @settings(max_examples=300, deadline=None)
-@given(pose_st, st.one_of(st.none(), inside_st), st.booleans())
-def test_gate_refuses_exactly_what_the_rules_forbid(pose, prev, with_step):
+@given(pose_prev_st, st.booleans())
+def test_gate_refuses_exactly_what_the_rules_forbid(pose_prev, with_step):
+    pose, prev = pose_prev
     limits = SafetyLimits(max_step=STEP if with_step else None)
     ok = naive_allowed(pose, prev, limits)
+    _GATE["allowed" if ok else "refused"] += 1
+    _GATE["step_refused"] += (not ok) and naive_allowed(pose, None, limits)
     if ok:
         np.testing.assert_array_equal(limits.gate(pose, prev), np.asarray(pose, np.float64))
     else:
@@ -62,9 +63,18 @@ def test_gate_refuses_exactly_what_the_rules_forbid(pose, prev, with_step):
             limits.gate(pose, prev)
 
 
+def test_the_gate_property_saw_every_rule():
+    """The property above is not vacuous: allowed poses, refused ones, and poses refused only for
+    their step from the previous pose all occurred."""
+    if not sum(_GATE.values()):
+        pytest.skip("runs after test_gate_refuses_exactly_what_the_rules_forbid in the same session")
+    assert min(_GATE.values()) >= 20, _GATE
+
+
 @settings(max_examples=300, deadline=None)
-@given(pose_st, st.one_of(st.none(), inside_st))
-def test_clamp_projects_finite_poses_onto_the_allowed_box(pose, prev):
+@given(pose_prev_st)
+def test_clamp_projects_finite_poses_onto_the_allowed_box(pose_prev):
+    pose, prev = pose_prev
     limits = SafetyLimits(max_step=STEP, clamp=True)
     if not all(math.isfinite(v) for v in pose):
         with pytest.raises(SafetyError, match="not finite"):

@@ -40,6 +40,7 @@ except ImportError:  # CI installs ROS (.ci/ros-deps.sh) and sets JAXUS_REQUIRE_
     pytest.skip("ROS 1 (rospy, genpy) not importable: run `bash .ci/ros-deps.sh`", allow_module_level=True)
 
 import ros_helpers  # noqa: E402  (tests/, on the path via conftest.py)
+from helpers import naive_allowed  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 NODE = ROOT / "tests" / "sim_sawyer_node.py"
@@ -394,7 +395,7 @@ def test_nothing_outside_the_limits_is_published(robot, node, proposal):
     prev = None if robot.last_sent is None else robot.last_sent.copy()
     t0 = time.time()
     h_start = robot.measured(robot._state[1])[0][2]
-    expected_ok = not robot.limits.violations(proposal, prev)
+    expected_ok = naive_allowed(proposal, prev, robot.limits)  # the rules restated, not the gate's code
     try:
         robot.move(proposal)
         sent = True
