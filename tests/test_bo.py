@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from jaxus import bo, deep_kernel, gp, objectives, space
@@ -231,22 +231,34 @@ def _turbo_reference(improved, tol_s, tol_f, cfg):
     return length, succ, fail, restarts
 
 
+# a restart takes 7 halvings of 0.8 (below 0.5^7), i.e. 42 failures with few successes between
+# (8 and 48 after growing to 1.6):
+# random lists almost never get there, so the examples below make sure they do
+_RESTARTS = [(False, True)] * 48
+_GROW_THEN_RESTART = [(True, True)] * 9 + [(False, True)] * 50 + [(False, False)] * 3
+
+
 @settings(max_examples=15, deadline=None)
-@given(st.lists(st.booleans(), min_size=1, max_size=60))
-def test_turbo_trust_region_follows_the_reference_rule(improved):
+@example(_RESTARTS)
+@example(_GROW_THEN_RESTART)
+@given(st.lists(st.tuples(st.booleans(), st.booleans() | st.just(True)), min_size=1, max_size=60))
+def test_turbo_trust_region_follows_the_reference_rule(steps):
+    # steps: (improved, active) per evaluation; an inactive step (a design point) changes nothing
     cfg = bo.method_config("turbo", TINY)
     ts = bo.TurboState(jnp.float32(cfg.turbo.length_init), jnp.int32(0), jnp.int32(0), jnp.int32(0))
     update = _TURBO_UPDATE(cfg)
-    for ok in improved:
-        ts = update(ts, jnp.asarray(ok))
-    ref = _turbo_reference(improved, cfg.turbo.success_tol, 6, cfg.turbo)
+    for ok, active in steps:
+        ts = update(ts, jnp.asarray(ok), jnp.asarray(active))
+    ref = _turbo_reference([ok for ok, active in steps if active], cfg.turbo.success_tol, 6, cfg.turbo)
     assert float(ts.length) == pytest.approx(ref[0])
     assert (int(ts.n_success), int(ts.n_failure), int(ts.n_restarts)) == ref[1:]
+    if steps in (_RESTARTS, _GROW_THEN_RESTART):
+        assert ref[3] == 1  # the examples do reach a restart
 
 
 def _TURBO_UPDATE(cfg, _cache={}):  # noqa: B006 - one compile for all examples
     if "f" not in _cache:
-        _cache["f"] = jax.jit(lambda ts, ok: bo._turbo_update(ts, ok, jnp.asarray(True), cfg))
+        _cache["f"] = jax.jit(lambda ts, ok, active: bo._turbo_update(ts, ok, active, cfg))
     return _cache["f"]
 
 
