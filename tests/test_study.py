@@ -207,9 +207,18 @@ def test_programs_compiled_ahead_on_threads_equal_sequential_compiles(loop):
 
 
 def test_same_seed_same_results(loop):
-    again = loop["fn"](loop["keys"], loop["phantoms"], loop["variables"], None)
-    np.testing.assert_array_equal(np.asarray(again.poses), np.asarray(loop["trace"].poses))
-    np.testing.assert_array_equal(np.asarray(again.qualities), np.asarray(loop["trace"].qualities))
+    # a fresh build and compile of the program gives the same numbers, and each run's trace
+    # depends on its own key only: with the run axis reversed, the trace comes back reversed
+    mc, ms = loop["models"]
+    fresh = _compile(make_closed_loop(SC, BOC, "rbf", mc, ms, expectation=True, scan_fn=fake_scan),
+                     loop["keys"], loop["phantoms"], loop["variables"], None)
+    again = fresh(loop["keys"], loop["phantoms"], loop["variables"], None)
+    jax.tree.map(np.testing.assert_array_equal, again, loop["trace"])
+    flipped = loop["fn"](loop["keys"][:, :, ::-1], loop["phantoms"], loop["variables"], None)
+    np.testing.assert_array_equal(np.asarray(flipped.poses)[:, :, ::-1],
+                                  np.asarray(loop["trace"].poses))
+    np.testing.assert_array_equal(np.asarray(flipped.qualities)[:, :, ::-1],
+                                  np.asarray(loop["trace"].qualities))
 
 
 def test_stage_hashes_follow_dependencies():
