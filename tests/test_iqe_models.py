@@ -159,6 +159,11 @@ def test_scores_are_pure_vmappable_and_in_unit_interval(tiny):
     assert_allclose(qa * 4, jnp.round(qa * 4))  # argmax scores are grades (g-1)/4
     logits = jax.jit(m.apply)(v, jax.vmap(lambda im: preprocess(im, m.config.input))(imgs))
     assert_allclose(qa, jnp.argmax(logits, axis=1) / 4)
+    # expectation mode (the study's): E[grade − 1] / 4 under the softmax, in NumPy from the logits
+    z = np.asarray(logits, np.float64)
+    p = np.exp(z - z.max(axis=1, keepdims=True))
+    p /= p.sum(axis=1, keepdims=True)
+    np.testing.assert_allclose(np.asarray(batch), p @ np.arange(5) / 4, atol=1e-5)
     mu, vu = tiny["unet"]
     qs = jax.jit(jax.vmap(make_qs(mu, vu)))(jax.random.uniform(jax.random.key(5), (6, 48, 48)))
     assert qs.shape == (6,) and bool(jnp.all((qs >= 0) & (qs <= 1)))
@@ -194,5 +199,12 @@ def test_apply_variants_take_variables_as_traced_arguments(tiny):
         f = jax.jit(jax.vmap(lambda v, im, m=m, apply=apply: apply(m, v, im), in_axes=(None, 0)))
         assert_allclose(f(v, imgs), jax.jit(jax.vmap(make(m, v)))(imgs))
         # a different set of weights changes the output without recompiling the function
-        v2 = jax.tree.map(lambda x: x * 0.5, v)
-        assert f(v2, imgs).shape == (4,)
+        leaves, tree = jax.tree.flatten(v)
+        noise = jax.random.split(jax.random.key(8), len(leaves))
+        v2 = jax.tree.unflatten(tree, [x + 0.5 * jax.random.normal(k, x.shape, x.dtype)
+                                       if x.ndim > 1 else x for x, k in zip(leaves, noise, strict=True)])
+        out2 = f(v2, imgs)
+        assert_allclose(out2, jax.jit(jax.vmap(make(m, v2)))(imgs))
+        if kind == "classifier-ssop":  # (the untrained tiny U-Net's q_s is clipped at 1 for both)
+            assert not np.allclose(np.asarray(out2), np.asarray(f(v, imgs)))
+        assert f._cache_size() == 1
