@@ -127,9 +127,16 @@ def test_resize_without_opencv_uses_pillow_or_says_what_is_missing(monkeypatch):
     monkeypatch.setattr(builtins, "__import__", no_cv2)
     out = data._resize(a, 32, nearest=True)
     assert out.shape == (32, 32) and out.dtype == np.uint8
-    # nearest neighbour picks source pixels: every output value occurs in the input
-    assert set(np.unique(out)) <= set(np.unique(a)) and with_cv2.shape == out.shape
-    assert abs(float(data._resize(a, 32, nearest=False).mean()) - float(a.mean())) < 3
+    # nearest neighbour, written out: Pillow samples the source pixel under each output pixel's
+    # centre, OpenCV's INTER_NEAREST the one under its corner (a half-pixel shift between them)
+    centre = np.floor((np.arange(32) + 0.5) * 40 / 32).astype(int)
+    corner = np.floor(np.arange(32) * 40 / 32).astype(int)
+    np.testing.assert_array_equal(out, a[np.ix_(centre, centre)])
+    np.testing.assert_array_equal(with_cv2, a[np.ix_(corner, corner)])
+    # downsizing by 2 with Pillow's BOX filter is the 2 × 2 block mean (to rounding)
+    b = np.random.default_rng(0).integers(0, 256, (64, 64)).astype(np.uint8)
+    box = data._resize(b, 32, nearest=False).astype(float)
+    np.testing.assert_allclose(box, b.reshape(32, 2, 32, 2).mean(axis=(1, 3)), atol=1.0)
 
     def no_cv2_no_pil(name, *args, **kw):
         if name == "cv2" or name.startswith("PIL"):

@@ -29,7 +29,7 @@ from jaxus.phantom import (
     scan,
     stack_phantoms,
 )
-from jaxus.phantom.contact import PROBE_RADIUS, rotation
+from jaxus.phantom.contact import PROBE_RADIUS, quaternion, rotation
 from jaxus.phantom.dataset import (
     MANIFEST_FIELDS,
     assign_splits,
@@ -528,10 +528,19 @@ def test_user_phantom_is_a_pytree():
     np.testing.assert_allclose(ph.bladder_center[2], -0.050 - 0.005, rtol=1e-6)
 
 
-def test_rotation_is_orthonormal():
-    r = np.asarray(rotation(0.1, -0.2, 0.4))
-    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-6)
-    np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-6)
+def test_rotation_and_quaternion_match_scipy():
+    # R = Rz(yaw) Ry(pitch) Rx(roll): SciPy's intrinsic "ZYX" Euler angles (yaw, pitch, roll)
+    from scipy.spatial.transform import Rotation
+
+    for roll, pitch, yaw in ((0.1, -0.2, 0.4), (0.3, 0.0, 0.0), (0.0, 0.0, -0.7), (-0.25, 0.35, 1.2)):
+        ref = Rotation.from_euler("ZYX", [yaw, pitch, roll])
+        np.testing.assert_allclose(np.asarray(rotation(roll, pitch, yaw)), ref.as_matrix(), atol=1e-6)
+        x, y, z, w = ref.as_quat()
+        q = np.asarray(quaternion(roll, pitch, yaw))
+        np.testing.assert_allclose(q * np.sign(q[0] * w), [w, x, y, z], atol=1e-6)
+    # roll alone turns the elevation axis (y) towards z: the imaging plane tilts out of plane
+    np.testing.assert_allclose(np.asarray(rotation(0.3, 0.0, 0.0)) @ [0, 1, 0],
+                               [0, np.cos(0.3), np.sin(0.3)], atol=1e-6)
 
 
 def test_assign_splits_is_stratified():

@@ -35,11 +35,18 @@ def test_latin_hypercube_strata(n):
         assert sorted(np.minimum(strata, n - 1)) == list(range(n))
 
 
-def test_uniform_inside_and_deterministic():
-    a = space.uniform(jax.random.PRNGKey(0), 100)
-    b = space.uniform(jax.random.PRNGKey(0), 100)
-    np.testing.assert_array_equal(a, b)
-    assert bool(jnp.all(space.contains(a)))
+def test_uniform_is_uniform_over_region_a():
+    # each coordinate U(low, high) (Kolmogorov–Smirnov against the uniform CDF), the six drawn
+    # independently (no correlation beyond sampling noise), another key other points
+    from scipy import stats
+
+    a = np.asarray(space.uniform(jax.random.PRNGKey(0), 2000), np.float64)
+    u = (a - np.asarray(space.REGION.low)) / (np.asarray(space.REGION.high) - np.asarray(space.REGION.low))
+    for j in range(6):
+        assert stats.kstest(u[:, j], "uniform").pvalue > 1e-3, j
+    corr = np.corrcoef(u.T)[np.triu_indices(6, 1)]
+    assert np.max(np.abs(corr)) < 0.1  # ~4.5 SD of a correlation at n = 2000
+    assert not np.allclose(a[:10], np.asarray(space.uniform(jax.random.PRNGKey(1), 2000))[:10])
 
 
 def test_check_pose_errors_name_the_coordinate():
