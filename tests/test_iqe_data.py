@@ -342,13 +342,31 @@ def test_cli_train_then_score(ds, tmp_path, capsys):
     meta = json.loads((out / "meta.json").read_text())
     assert meta["kind"] == "unet" and len(meta["history"]["loss"]) == 2
     assert 0 < meta["config"]["area_ref"] < 1
-    img = str(data.scan(ds)[-1].image)
+    records = data.scan(ds)
+    imgs = [str(records[0].image), str(records[-1].image)]
+    # the 2-epoch net's mask probabilities are ~0.5 everywhere, so q_s would clip at 1 for any
+    # image: a larger reference area (read from meta.json, as a user's edit would be) unclips it
+    meta["config"]["area_ref"] = 4.0
+    (out / "meta.json").write_text(json.dumps(meta))
     capsys.readouterr()
-    assert main(["score", "--model", str(out), img, img]) == 0
+    assert main(["score", "--model", str(out), *imgs]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
-    assert len(lines) == 2 and lines[0] == lines[1] and lines[0].startswith(img)
-    assert 0.0 <= float(lines[0].split()[-1]) <= 1.0
-    assert main(["score", "--model", str(out), img, "--force", "3", "--f-min", "5"]) == 0
+    assert [ln.split("\t")[0] for ln in lines] == imgs
+    # each printed score is q_s = clip(mean σ(logits) / area_ref, 0, 1) of that image, from the
+    # saved network's raw output
+    import jax
+    import jax.numpy as jnp
+
+    from jaxus.iqe_flax.estimator import load_estimator
+    from jaxus.iqe_flax.transforms import preprocess
+
+    model, variables, _ = load_estimator(out)
+    for line, path in zip(lines, imgs, strict=True):
+        x = preprocess(jnp.asarray(data.read_image(path), jnp.float32) / 255.0, model.config.input)
+        prob = jax.nn.sigmoid(np.asarray(model.apply(variables, x[None]), np.float64))
+        want = np.clip(prob.mean() / meta["config"]["area_ref"], 0, 1)
+        assert 0.01 < want < 0.99 and float(line.split("\t")[1]) == pytest.approx(want, abs=6e-5)
+    assert main(["score", "--model", str(out), imgs[1], "--force", "3", "--f-min", "5"]) == 0
     assert capsys.readouterr().out.strip().endswith("0.0000")
 
 
