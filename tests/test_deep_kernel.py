@@ -10,8 +10,15 @@ def test_paper_architecture():
     params = deep_kernel.init(jax.random.PRNGKey(0))
     shapes = [params[k]["kernel"].shape for k in sorted(params, key=lambda s: int(s[-1]))]
     assert shapes == [(6, 400), (400, 300), (300, 1)]
-    out = deep_kernel.features(params)(jnp.zeros((5, 6)))
+    # the forward pass written out in NumPy: ReLU(x W1 + b1) -> ReLU(· W2 + b2) -> · W3 + b3
+    x = np.asarray(jax.random.uniform(jax.random.PRNGKey(1), (5, 6)), np.float64)
+    h = x
+    for name in ("Dense_0", "Dense_1"):
+        h = np.maximum(h @ np.asarray(params[name]["kernel"]) + np.asarray(params[name]["bias"]), 0)
+    ref = h @ np.asarray(params["Dense_2"]["kernel"]) + np.asarray(params["Dense_2"]["bias"])
+    out = deep_kernel.features(params)(jnp.asarray(x, jnp.float32))
     assert out.shape == (5, 1)
+    np.testing.assert_allclose(np.asarray(out), ref, rtol=1e-4, atol=1e-5)
 
 
 def test_train_save_load_roundtrip(tmp_path):
@@ -21,7 +28,7 @@ def test_train_save_load_roundtrip(tmp_path):
     cfg = deep_kernel.TrainConfig(hidden=(16, 8), max_epochs=60, patience=10)
     res = deep_kernel.train(key, poses, q, cfg)
     assert res.train_loss.shape == (60,) and res.val_loss.shape == (60,)
-    assert res.val_loss.min() < res.val_loss[0]
+    assert res.val_loss.min() < res.val_loss[0]  # (learning itself: tests/test_bo.py end to end)
     # same key, same result
     again = deep_kernel.train(key, poses, q, cfg)
     np.testing.assert_array_equal(res.val_loss, again.val_loss)
