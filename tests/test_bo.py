@@ -207,6 +207,10 @@ def test_methods_run_vmapped(method):
         n = cfg.n_total
         strata = np.sort(np.floor(u * n).astype(int), axis=1)
         np.testing.assert_array_equal(strata, np.broadcast_to(np.arange(n)[None, :, None], strata.shape))
+    if method == "random":  # uniform search: the pooled unit-cube coordinates are U(0, 1)
+        from scipy import stats
+
+        assert stats.kstest(u.ravel(), "uniform").pvalue > 1e-3
     if method in ("random", "lhs"):  # no GP: no fit recorded
         np.testing.assert_array_equal(np.asarray(tr.params.log_noise_var), np.log(np.float32(0.01)))
     if method == "turbo":
