@@ -222,6 +222,9 @@ def test_images_in_range_and_masks_inside_fan(lhs_scans):
         assert np.all(s.mask[:, ~fan] == 0)
         assert s.mask.any()
         assert set(np.unique(s.mask)) <= {0.0, 1.0}
+        # where the bladder is imaged the fan is filled with echo (speckle), not left black
+        fill = (s.image[s.appears][:, fan] > 0).mean(axis=1)
+        assert fill.min() > 0.5, fill.min()
 
 
 def test_grade_rule_follows_appearance(lhs_scans):
@@ -240,6 +243,22 @@ def test_grade_rule_follows_appearance(lhs_scans):
         np.testing.assert_array_equal(g == 5, q >= 0.8)  # HQR (q > 0.8) lies inside grade 5
         np.testing.assert_allclose(s.force, poses[:, 2], rtol=0.01)
         assert len(np.unique(g)) == 5  # every grade occurs under LHS
+        # better grades show more of the bladder: rank correlation of the grade with the mask
+        # area counted here (measured 0.71-0.74 on the three phantoms)
+        area = s.mask.reshape(len(q), -1).sum(1)
+        rank = lambda x: np.argsort(np.argsort(x))  # noqa: E731
+        assert np.corrcoef(rank(g[s.appears]), rank(area[s.appears]))[0, 1] > 0.5
+
+
+def test_known_scenes_grade_as_the_rubric_says():
+    # centred and untilted over the bladder at 12 N: a clear depiction (grade 5) on every phantom;
+    # sliding the probe sideways moves the bladder out of the fan and the grade falls with it
+    offsets = (0.0, 0.03, 0.05)
+    names = [n for n in NAMES for _ in offsets]
+    poses = np.array([[x, 0, 12.0, 0, 0, 0] for _ in NAMES for x in offsets])
+    g = _scans(names, poses).grade.reshape(len(NAMES), len(offsets))
+    assert np.all(g[:, 0] == 5), g
+    assert np.all(np.diff(g, axis=1) <= 0) and np.all(g[:, -1] <= 3), g
 
 
 def _dilate(m: np.ndarray, r: int) -> np.ndarray:
