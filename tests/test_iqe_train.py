@@ -77,11 +77,42 @@ def _default_fit(kind):
 
 @pytest.mark.parametrize("kind", ["classifier-ssop", "unet"])
 def test_defaults_give_the_numbers_of_the_code_before(kind):
+    # a regression guard (recorded numbers, not an oracle): the convergence options left the
+    # default recipe's results unchanged; the recipe itself is checked against NumPy in
+    # test_default_optimizer_is_usqnets_recipe_written_out
     loss, mean, mean_abs = _default_fit(kind)
     ref_loss, ref_mean, ref_abs = REFERENCE[kind]
     np.testing.assert_allclose(loss, ref_loss, rtol=1e-5)
     assert mean == pytest.approx(ref_mean, rel=1e-4, abs=1e-6)
     assert mean_abs == pytest.approx(ref_abs, rel=1e-5)
+
+
+def test_default_optimizer_is_usqnets_recipe_written_out():
+    # the default chain against the recipe in NumPy: SGD with momentum 0.9 at 5e-3 on g + 5e-4 p,
+    # the update scaled by 0.1 on the step that completes the 10th epoch (3 steps here) whose mean
+    # loss did not improve on the best
+    cfg, spe, epochs = train.TrainConfig(), 3, 42
+    tx = train.make_optimizer(cfg, spe)
+    rng = np.random.default_rng(0)
+    p = {"w": rng.normal(size=4).astype(np.float32)}
+    st = tx.init(p)
+    w, trace = p["w"].astype(np.float64), np.zeros(4)
+    scales = []
+    for t in range(epochs * spe):
+        epoch = t // spe
+        loss = 1.0 / (1 + epoch) if epoch < 20 else 0.02  # improving up to epoch 20, then flat
+        g = rng.normal(size=4)
+        upd, st = tx.update({"w": g.astype(np.float32)}, st, p, value=np.float32(loss))
+        trace = 0.9 * trace + (g + 5e-4 * w)
+        scale = np.asarray(upd["w"], np.float64) / (-5e-3 * trace)
+        np.testing.assert_allclose(scale, scale[0], rtol=1e-3)  # one scale for every weight
+        scales.append(scale[0])
+        w = w + np.asarray(upd["w"], np.float64)
+        p = {"w": w.astype(np.float32)}
+    want = np.ones(epochs * spe)
+    want[30 * spe + spe - 1:] = 0.1  # epochs 21-30 flat: cut on epoch 30's last step
+    want[40 * spe + spe - 1:] = 0.01  # and again after 10 more
+    np.testing.assert_allclose(scales, want, rtol=1e-3)
 
 
 def test_cosine_schedule_matches_the_closed_form_and_drives_the_optimizer():
