@@ -93,6 +93,7 @@ def test_default_optimizer_is_usqnets_recipe_written_out():
     # loss did not improve on the best
     cfg, spe, epochs = train.TrainConfig(), 3, 42
     tx = train.make_optimizer(cfg, spe)
+    update = jax.jit(tx.update)
     rng = np.random.default_rng(0)
     p = {"w": rng.normal(size=4).astype(np.float32)}
     st = tx.init(p)
@@ -102,7 +103,7 @@ def test_default_optimizer_is_usqnets_recipe_written_out():
         epoch = t // spe
         loss = 1.0 / (1 + epoch) if epoch < 20 else 0.02  # improving up to epoch 20, then flat
         g = rng.normal(size=4)
-        upd, st = tx.update({"w": g.astype(np.float32)}, st, p, value=np.float32(loss))
+        upd, st = update({"w": g.astype(np.float32)}, st, p, value=np.float32(loss))
         trace = 0.9 * trace + (g + 5e-4 * w)
         scale = np.asarray(upd["w"], np.float64) / (-5e-3 * trace)
         np.testing.assert_allclose(scale, scale[0], rtol=1e-3)  # one scale for every weight
