@@ -336,8 +336,16 @@ def test_cv_without_validation_records_the_training_loss(tmp_path):
                np.array(["train"] * 20))
     res = cv.run_cv(a, folds=1, configs=("ssop",), model_overrides=dict(TINY["classifier-ssop"]),
                     train_overrides=dict(FAST, epochs=2), progress=False, log=lambda *_: None)
-    assert res["training"]["ssop"] == [{"epochs_run": 2, "loss": res["training"]["ssop"][0]["loss"]}]
-    assert len(res["training"]["ssop"][0]["loss"]) == 2
+    # the recorded curve is the fold's own training: fit on that fold's training images with the
+    # fold's seed gives the same losses
+    (tr, _), = cv.stratified_shuffle_splits(grades, 1, 0.1, 0)
+    model = build_model("classifier-ssop", default_config("classifier-ssop", **TINY["classifier-ssop"]))
+    _, hist = train.fit(model, images[tr], grades[tr],
+                        train.default_train_config("classifier-ssop", **FAST, epochs=2, loss="ce",
+                                                   seed=0), progress=False)
+    assert res["training"]["ssop"][0]["epochs_run"] == 2 and set(res["training"]["ssop"][0]) == {
+        "epochs_run", "loss"}
+    np.testing.assert_allclose(res["training"]["ssop"][0]["loss"], hist["loss"], rtol=1e-6)
     png = cv.plot_curves(res, tmp_path / "loss.png")  # training loss only
     assert png.read_bytes()[:4] == b"\x89PNG"
     with pytest.raises(ValueError, match="no training curves"):
