@@ -5,10 +5,14 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxus.iqe_flax import InputConfig, build_model, cv, data, default_config, train
+from jaxus.iqe_flax.estimator import load_estimator
+from jaxus.iqe_flax.transforms import preprocess
 
 cv2 = pytest.importorskip("cv2")
 
@@ -354,12 +358,6 @@ def test_cli_train_then_score(ds, tmp_path, capsys):
     assert [ln.split("\t")[0] for ln in lines] == imgs
     # each printed score is q_s = clip(mean σ(logits) / area_ref, 0, 1) of that image, from the
     # saved network's raw output
-    import jax
-    import jax.numpy as jnp
-
-    from jaxus.iqe_flax.estimator import load_estimator
-    from jaxus.iqe_flax.transforms import preprocess
-
     model, variables, _ = load_estimator(out)
     for line, path in zip(lines, imgs, strict=True):
         x = preprocess(jnp.asarray(data.read_image(path), jnp.float32) / 255.0, model.config.input)

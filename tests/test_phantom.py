@@ -227,6 +227,13 @@ def test_images_in_range_and_masks_inside_fan(lhs_scans):
         assert fill.min() > 0.5, fill.min()
 
 
+def _rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman's rank correlation (ties broken by order), in NumPy."""
+    def ranks(x):
+        return np.argsort(np.argsort(x))
+    return float(np.corrcoef(ranks(a), ranks(b))[0, 1])
+
+
 def test_grade_rule_follows_appearance(lhs_scans):
     poses, scans = lhs_scans
     for s in scans.values():
@@ -246,8 +253,7 @@ def test_grade_rule_follows_appearance(lhs_scans):
         # better grades show more of the bladder: rank correlation of the grade with the mask
         # area counted here (measured 0.71-0.74 on the three phantoms)
         area = s.mask.reshape(len(q), -1).sum(1)
-        rank = lambda x: np.argsort(np.argsort(x))  # noqa: E731
-        assert np.corrcoef(rank(g[s.appears]), rank(area[s.appears]))[0, 1] > 0.5
+        assert _rank_correlation(g[s.appears], area[s.appears]) > 0.5
 
 
 def test_known_scenes_grade_as_the_rubric_says():
@@ -304,8 +310,7 @@ def test_mask_marks_a_dark_bladder_the_image_shows(lhs_scans):
         # this ring takes the whole mask against a ring that includes the blend; > 0.2 is 3 SE
         # above no association for ~230 frames)
         wall = np.minimum(s.cnr_anterior, s.cnr_posterior)[shown]
-        rank = lambda x: np.argsort(np.argsort(x))  # noqa: E731
-        assert np.corrcoef(rank(wall), rank(cnr))[0, 1] > 0.2, name
+        assert _rank_correlation(wall, cnr) > 0.2, name
 
 
 def test_uncoupled_frames_are_dark_with_empty_mask_and_grade_1():
