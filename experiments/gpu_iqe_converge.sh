@@ -11,7 +11,9 @@
 # Usage on the device machine (after installing the wheel into /tmp/site, as gpu_iqe_cv.sh):
 #   bash experiments/gpu_iqe_converge.sh "$OUT" [FOLDS=3] [BUDGET_S=1080]   (IQE_CLS_BATCH=32: other batch;
 #   IQE_EPOCHS, IQE_PATIENCE, IQE_CLS_MIN_EPOCHS, IQE_UNET_MIN_EPOCHS: 30, 6, 10, 8 by default;
-#   IQE_SKIP_UNETS=1: the classifiers only; IQE_MONITOR=loss: stop on the validation loss)
+#   IQE_SKIP_UNETS=1: the classifiers only; IQE_MONITOR=loss: stop on the validation loss;
+#   IQE_BN_RECAL=K: the classifiers' BatchNorm statistics recomputed from K batches before each
+#   validation and for the kept weights, `--bn-recalibrate K`)
 # A CPU smoke of the same path at a tiny size (what experiments/results/cpu2_iqe_converge_smoke/
 # holds): IQE_DATA=ds32.npz IQE_DTYPE=float32 PYTHON=.venv/bin/python IQE_MODEL_ARGS="--size 32
 #   --stages 1,1 --width 8 --unet-width 8 --unet-depth 2" bash experiments/gpu_iqe_converge.sh OUT
@@ -49,6 +51,7 @@ common=(--data "$data" --folds "$folds" --dtype "${IQE_DTYPE:-bfloat16}" --val-f
         --no-progress "${model_args[@]}")
 timeout "${IQE_CLS_TIMEOUT:-560}" $py -m jaxus.cli eval-iqe "${common[@]}" --out "$out/classifiers" \
   --configs "${IQE_CLS_CONFIGS:-ssop,bilinear}" --batch-size "${IQE_CLS_BATCH:-64}" --lr-scale linear --warmup-epochs 2 --min-epochs "${IQE_CLS_MIN_EPOCHS:-10}" \
+  --bn-recalibrate "${IQE_BN_RECAL:-0}" \
   2>&1 | grep -v warp | tee -a "$log"
 echo "classifiers done: $(( $(date +%s) - t0 )) s" | tee -a "$log"
 left=$(( budget - ($(date +%s) - t0) ))

@@ -20,6 +20,9 @@
 #   part_c2            Table I only, longer: classifiers ≤ 60 epochs, early stopping on the
 #                      validation loss, patience 12, not before epoch 20 (session 11's part_c
 #                      stopped them early on a noisy accuracy curve; issue 15)
+#   part_c3            part_c2 for RN50+SSoP with the BatchNorm statistics recalibrated from 16
+#                      batches before each validation (--bn-recalibrate 16; session 12 found the
+#                      running averages lagging the weights), the paper preset's classifier recipe
 out=${1:?output dir}
 mkdir -p "$out"/{A,B,C,C2,D}
 export PYTHONPATH=${PYTHONPATH:-/tmp/site:$PWD} PYTHONUNBUFFERED=1
@@ -79,6 +82,15 @@ part_c2() {
     IQE_CLS_TIMEOUT=600 IQE_SKIP_UNETS=1 IQE_CLS_CONFIGS=ssop,bilinear \
     bash $E/gpu_iqe_converge.sh "$out/C2" 3 720 > "$out/C2/run.log" 2>&1
   stamp "C2 rc=$?"
+}
+
+part_c3() {
+  stamp "C3 start"
+  mkdir -p "$out/C3"
+  XLA_PYTHON_CLIENT_PREALLOCATE=false IQE_EPOCHS=60 IQE_PATIENCE=12 IQE_CLS_MIN_EPOCHS=20 IQE_MONITOR=loss \
+    IQE_BN_RECAL=16 IQE_CLS_TIMEOUT="${C3_TIMEOUT:-600}" IQE_SKIP_UNETS=1 IQE_CLS_CONFIGS="${C3_CONFIGS:-ssop}" \
+    bash $E/gpu_iqe_converge.sh "$out/C3" 3 720 > "$out/C3/run.log" 2>&1
+  stamp "C3 rc=$?"
 }
 
 part_c() {

@@ -9,12 +9,14 @@ import json
 import math
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import serialization
 
 from jaxus.iqe_flax import InputConfig, build_model, cv, default_config, train
 from jaxus.iqe_flax.data import Arrays
+from jaxus.iqe_flax.transforms import preprocess_batch
 
 INP = InputConfig(size=32, channels=1, mean=(0.5,), std=(0.25,))
 TINY = {
@@ -361,3 +363,86 @@ def test_a_validation_split_with_no_images_is_refused():
     with pytest.raises(ValueError, match="leaves 5 training and 0 validation images of 5"):
         train.fit(_model("classifier-ssop"), images, grades,
                   train.TrainConfig(val_fraction=0.1, epochs=1), progress=False)
+
+
+# --- BatchNorm recalibration ("precise BN") -----------------------------------------------------
+
+def _trained_a_little(kind, images, grades, masks, steps=3):
+    """Variables after a few high-rate steps: running averages that lag the weights."""
+    m = _model(kind)
+    cfg = train.TrainConfig(**FAST, epochs=1, loss="djb" if kind == "unet" else "ce",
+                            balanced=kind != "unet")
+    from jaxus.iqe_flax import init_variables
+
+    v = init_variables(m, 0)
+    step = train.make_train_step(m, cfg, steps, kind == "unet")
+    tx = train.make_optimizer(cfg, steps)
+    state = train.TrainState(v["params"], v["batch_stats"], tx.init(v["params"]),
+                             jnp.zeros((), jnp.int32))
+    targets = masks if kind == "unet" else grades - 1
+    for i in range(steps):
+        state, _ = step(state, jnp.asarray(images), jnp.asarray(targets), jax.random.key(i))
+    return m, {"params": state.params, "batch_stats": state.batch_stats}
+
+
+def _train_mode_output(m, v, images):
+    """The oracle: the net as training mode computes it, BN on this batch's own statistics."""
+    x = preprocess_batch(jnp.asarray(images, jnp.float32) / 255.0, m.config.input)
+    return np.asarray(m.apply(v, x, train=True, mutable=["batch_stats"])[0])
+
+
+def _eval_mode_output(m, v, images):
+    x = preprocess_batch(jnp.asarray(images, jnp.float32) / 255.0, m.config.input)
+    return np.asarray(m.apply(v, x, train=False))
+
+
+@pytest.mark.parametrize("kind", ["classifier-ssop", "unet"])
+def test_recalibrated_bn_makes_eval_mode_compute_what_training_mode_computes(kind):
+    images, grades, masks = tiny_data()
+    m, v = _trained_a_little(kind, images, grades, masks)
+    want = _train_mode_output(m, v, images)
+    # the lagging running averages give another net (so the check below can fail)...
+    assert not np.allclose(_eval_mode_output(m, v, images), want, rtol=1e-3, atol=1e-3)
+    # ... each recalibration batch holding all 20 images once, the running statistics become the
+    # batch statistics of the whole set, layer after layer
+    r = train.recalibrate_bn(m, v, images, batch_size=len(images), n_batches=2, seed=3)
+    np.testing.assert_allclose(_eval_mode_output(m, r, images), want, rtol=1e-4, atol=1e-4)
+    assert _leaves(r["params"]).tobytes() == _leaves(v["params"]).tobytes()
+
+
+def test_recalibration_averages_batch_statistics():
+    """First BN layer (its input does not depend on BN): over whole permutations of the data, the
+    mean of the batch means is the data mean, and the mean of the batch variances is at most the
+    data variance (law of total variance: the between-batch part is missing)."""
+    images, grades, masks = tiny_data()
+    m, v = _trained_a_little("classifier-ssop", images, grades, masks)
+    full = train.recalibrate_bn(m, v, images, batch_size=20, n_batches=1)["batch_stats"]
+    small = train.recalibrate_bn(m, v, images, batch_size=5, n_batches=8)["batch_stats"]
+    f, s = full["backbone"]["stem_bn"], small["backbone"]["stem_bn"]
+    np.testing.assert_allclose(np.asarray(s["mean"]), np.asarray(f["mean"]), rtol=1e-5, atol=1e-6)
+    assert np.all(np.asarray(s["var"]) <= np.asarray(f["var"]) * (1 + 1e-5))
+    assert np.any(np.asarray(s["var"]) < np.asarray(f["var"]) * 0.999)
+
+
+def test_fit_validates_and_returns_recalibrated_weights():
+    images, grades, masks = tiny_data()
+    m = _model("classifier-ssop")
+    # without validation: the final weights; the batch covers the whole training set
+    cfg = train.TrainConfig(**{**FAST, "batch_size": 20}, epochs=2)
+    for k, equal in ((0, False), (1, True)):
+        v, _ = train.fit(m, images, grades, dataclasses.replace(cfg, bn_recalibrate=k),
+                         progress=False)
+        same = np.allclose(_eval_mode_output(m, v, images), _train_mode_output(m, v, images),
+                           rtol=1e-4, atol=1e-4)
+        assert same == equal, k
+    # with validation: the kept best epoch's weights, recalibrated on the training part
+    cfg = train.TrainConfig(**{**FAST, "batch_size": 15}, epochs=3, val_fraction=0.25,
+                            bn_recalibrate=1)
+    v, h = train.fit(m, images, grades, cfg, progress=False)
+    tr, va = train.validation_split(grades - 1, cfg)
+    assert (len(tr), h["val"]["n_train"]) == (15, 15)
+    np.testing.assert_allclose(_eval_mode_output(m, v, images[tr]),
+                               _train_mode_output(m, v, images[tr]), rtol=1e-4, atol=1e-4)
+    best = h["val"]["best_epoch"] - 1
+    ev = train.evaluate(m, v, images[va], grades[va] - 1, "ce")
+    np.testing.assert_allclose(ev["loss"], h["val_loss"][best], rtol=1e-5)

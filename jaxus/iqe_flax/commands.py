@@ -44,6 +44,10 @@ def _model_args(p) -> None:
     g.add_argument("--schedule", choices=["plateau", "cosine"], default=None,
                    help="plateau (the recipe) or linear warm-up + cosine decay over --epochs")
     g.add_argument("--warmup-epochs", type=int, default=None, help="cosine warm-up epochs (0)")
+    g.add_argument("--bn-recalibrate", type=int, default=None, metavar="K",
+                   help="recompute the BatchNorm running statistics of every validated and "
+                        "returned weight set from K training batches (0: keep the running "
+                        "averages; they lag the weights at a high rate)")
     g.add_argument("--lr-scale", choices=["none", "linear"], default="none",
                    help="linear: lr x batch-size / 16 (the recipe's batch)")
 
@@ -108,7 +112,7 @@ def _overrides(args, kind: str) -> dict:
 def _train_overrides(args) -> dict:
     d = dict(epochs=args.epochs, batch_size=args.batch_size, seed=args.seed)
     for name in ("lr", "val_fraction", "patience", "monitor", "min_delta", "min_epochs",
-                 "schedule", "warmup_epochs"):
+                 "schedule", "warmup_epochs", "bn_recalibrate"):
         if getattr(args, name) is not None:
             d[name] = getattr(args, name)
     if args.lr_scale == "linear":

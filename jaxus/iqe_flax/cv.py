@@ -199,8 +199,12 @@ def run_cv(arrays, folds: int = 10, configs=tuple(CV_CONFIGS), model_overrides=N
             res["seconds"][name].append(dt)
             res["training"][name].append(training_summary(hist))
             stop = res["training"][name][-1]
-            extra = (f", best epoch {stop['best_epoch']}/{stop['epochs_run']} val "
-                     f"{stop['metric']} {stop['best']:.4f}" if "best_epoch" in stop else "")
+            extra = ""
+            if "best_epoch" in stop:  # "best" is the monitored value: the metric or the loss
+                extra = (f", best epoch {stop['best_epoch']}/{stop['epochs_run']} val "
+                         f"{stop['metric']} {stop['best_val_metric']:.4f}")
+                if stop["monitor"] == "loss":
+                    extra += f", val loss {stop['best']:.4f}"
             log(f"fold {f + 1}/{folds} {name}: {json.dumps(m.get('avg', m))} ({dt:.1f} s{extra})")
         res["config"]["folds_done"] = f + 1
         if on_fold is not None:

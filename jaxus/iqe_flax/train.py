@@ -65,6 +65,7 @@ __all__ = [
     "evaluate",
     "epoch_indices",
     "make_train_step",
+    "recalibrate_bn",
     "fit",
     "predict",
     "reference_area",
@@ -99,6 +100,10 @@ class TrainConfig:
       schedule: "plateau" (the recipe) or "cosine" (warm-up + cosine decay over ``epochs``).
       warmup_epochs, lr_end_factor: the cosine schedule's warm-up and final rate / peak rate.
       lr_base_batch: if > 0, the rate is scaled linearly: ``lr · batch_size / lr_base_batch``.
+      bn_recalibrate: if > 0, every weight set that is validated or returned gets its BatchNorm
+        running statistics recomputed from this many training batches (:func:`recalibrate_bn`):
+        at a high rate the exponential averages lag the changing weights, so the eval-mode net
+        (and early stopping on it) swings from epoch to epoch while the weights themselves do not.
     """
 
     epochs: int = 100
@@ -122,13 +127,14 @@ class TrainConfig:
     warmup_epochs: int = 0
     lr_end_factor: float = 0.0
     lr_base_batch: int = 0
+    bn_recalibrate: int = 0
 
 
 # fields added after checkpoints were first written: a checkpoint without them was written with
 # these values (so the study's interrupted stages still resume)
 _ADDED_DEFAULTS = {f: getattr(TrainConfig, f) for f in (
     "val_fraction", "patience", "monitor", "min_delta", "min_epochs", "schedule", "warmup_epochs",
-    "lr_end_factor", "lr_base_batch")}
+    "lr_end_factor", "lr_base_batch", "bn_recalibrate")}
 
 
 def default_train_config(kind: str, **overrides) -> TrainConfig:
@@ -298,6 +304,45 @@ def evaluate(model, variables, images: np.ndarray, targets: np.ndarray, loss: st
 
 def _inputs(model, images_u8: jax.Array) -> jax.Array:
     return preprocess_batch(images_u8.astype(jnp.float32) / 255.0, model.config.input)
+
+
+def recalibrate_bn(model, variables, images_u8: np.ndarray, batch_size: int, n_batches: int,
+                   seed: int = 0) -> dict:
+    """``variables`` with every BatchNorm's running statistics recomputed for its weights.
+
+    "Precise BN" (Wu & Johnson 2021): for each layer, mean μ̂ = (1/K) Σ_k μ_k and variance
+    σ̂² = (1/K) Σ_k σ²_k over K = ``n_batches`` batches of ``batch_size`` training images (drawn
+    without replacement, cycling through fresh permutations), where μ_k, σ²_k are the batch
+    statistics that training-mode BN uses on batch k — read off a momentum-0 copy of ``model``,
+    with the eval-time inputs (no flip). With one batch holding every image once, eval mode then
+    computes exactly what training mode computes on that batch.
+
+    Args:
+      model: a Classifier or UNet (anything with a ``config.bn_momentum``).
+      variables: ``{"params", "batch_stats"}``; returned unchanged without batch statistics.
+      images_u8: (n, S, S) uint8 training images.
+    Returns:
+      ``{"params": variables["params"], "batch_stats": recomputed}``.
+    """
+    if not variables.get("batch_stats") or n_batches <= 0:
+        return variables
+    stats_of = _batch_stats_fn(type(model)(dataclasses.replace(model.config, bn_momentum=0.0)))
+    rng = np.random.default_rng([seed, 7919])
+    need = n_batches * batch_size
+    order = np.concatenate([rng.permutation(len(images_u8))
+                            for _ in range(-(-need // len(images_u8)))])[:need]
+    total = None
+    for b in order.reshape(n_batches, batch_size):
+        s = stats_of(variables, jnp.asarray(images_u8[b]))
+        total = s if total is None else jax.tree.map(jnp.add, total, s)
+    return {"params": variables["params"],
+            "batch_stats": jax.tree.map(lambda t: t / n_batches, total)}
+
+
+@functools.lru_cache(maxsize=16)
+def _batch_stats_fn(model):
+    return jax.jit(lambda v, x: model.apply(v, _inputs(model, x), train=True,
+                                            mutable=["batch_stats"])[1]["batch_stats"])
 
 
 def make_train_step(model, cfg: TrainConfig, steps_per_epoch: int, segmentation: bool):
@@ -515,6 +560,8 @@ def fit(model, images: np.ndarray, targets: np.ndarray, cfg: TrainConfig, *,
         post = dict(epoch=epoch + 1, loss=f"{history['loss'][-1]:.4f}")
         if validate:
             current = {"params": state.params, "batch_stats": state.batch_stats}
+            current = recalibrate_bn(model, current, images, cfg.batch_size, cfg.bn_recalibrate,
+                                     cfg.seed + epoch + 1)
             ev = evaluate(model, current, val_images, val_targets, cfg.loss)
             history["val_loss"].append(ev["loss"])
             history["val_metric"].append(ev["metric"])
@@ -539,7 +586,9 @@ def fit(model, images: np.ndarray, targets: np.ndarray, cfg: TrainConfig, *,
         bar.close()
     if validate:
         return jax.tree.map(jnp.asarray, best), history
-    return {"params": state.params, "batch_stats": state.batch_stats}, history
+    final = {"params": state.params, "batch_stats": state.batch_stats}
+    final = recalibrate_bn(model, final, images, cfg.batch_size, cfg.bn_recalibrate, cfg.seed)
+    return final, history
 
 
 def predict(model, variables, images: np.ndarray, batch_size: int = 64) -> np.ndarray:
