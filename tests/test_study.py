@@ -269,8 +269,13 @@ def test_iqe_training_configs_layer_recipe_shared_and_per_network_settings():
     # linearly scaled USQNet rate, the U-Net at the shared batch 16 with its own recipe (Adam)
     assert (cls.batch_size, cls.lr_base_batch, cls.optimizer, cls.lr) == (64, 16, "sgd", 5e-3)
     assert (unet.batch_size, unet.optimizer, unet.loss) == (16, "adam", "djb")
+    # the classifier's own schedule and stopping rule (Table I's recipe: docs/iqe.md) beside the
+    # U-Net's shared 30 epochs
+    assert (cls.epochs, cls.monitor, cls.patience, cls.min_epochs, cls.bn_recalibrate) == (
+        60, "loss", 12, 20, 16)
+    assert (unet.epochs, unet.monitor, unet.patience, unet.bn_recalibrate) == (30, "metric", 6, 0)
     for t in (cls, unet):
-        assert (t.epochs, t.val_fraction, t.patience, t.schedule) == (30, 0.1, 6, "cosine")
+        assert (t.val_fraction, t.schedule) == (0.1, "cosine")
     over = study_config.parse_overrides(
         ["iqe_epochs=100", "iqe_batch=8", 'unet_train={"val_fraction": 0, "patience": 0}'], paper)
     unet = pipeline.iqe_train_config(study_config.preset("paper", **over), "unet")

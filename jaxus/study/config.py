@@ -148,19 +148,23 @@ PRESETS: dict[str, StudyConfig] = {
     # inference on an H100; the 10-fold CV at bfloat16 gave the Tables I/II in docs/iqe.md.
     # IQE training to convergence within a device session instead of USQNet's fixed 100 epochs
     # (~13 min per model on an H100; 10 fixed epochs left the classifier never predicting grade 5):
-    # a 10 % stratified validation split of the training part, early stopping on its accuracy |
-    # Dice (patience 6) with the best epoch's weights, warm-up + cosine decay over at most 30
-    # epochs; the classifier at batch 64 with the linearly scaled rate (SGD 5e-3 x 64/16), as in
-    # experiments/gpu_iqe_converge.sh (docs/iqe.md). USQNet's fixed recipe instead: --set
+    # a 10 % stratified validation split of the training part, early stopping with the best
+    # epoch's weights, warm-up + cosine decay. The classifier (Table I's recipe since session 12,
+    # docs/iqe.md): batch 64 with the linearly scaled rate (SGD 5e-3 x 64/16), at most 60 epochs,
+    # stopping on the validation loss (patience 12, not before epoch 20), the BatchNorm statistics
+    # recomputed from 16 batches before each validation (at this rate the running averages lag the
+    # weights: the accuracy swung between 0.2 and 0.65 without it). The U-Net: at most 30 epochs,
+    # stopping on the validation Dice (patience 6). USQNet's fixed recipe instead: --set
     # iqe_epochs=100 and both *_train with {"val_fraction": 0, "patience": 0, "min_epochs": 0,
-    # "schedule": "plateau", "warmup_epochs": 0} (the classifier's also "batch_size": 16,
-    # "lr_base_batch": 0).
+    # "schedule": "plateau", "warmup_epochs": 0} (the classifier's also "epochs": 100,
+    # "batch_size": 16, "lr_base_batch": 0, "bn_recalibrate": 0).
     "paper": StudyConfig(
         preset="paper", classifier=(("dtype", "bfloat16"),), unet=(("dtype", "bfloat16"),),
         iqe_epochs=30,
-        classifier_train=(("batch_size", 64), ("lr_base_batch", 16), ("val_fraction", 0.1),
-                          ("patience", 6), ("min_epochs", 10), ("schedule", "cosine"),
-                          ("warmup_epochs", 2)),
+        classifier_train=(("epochs", 60), ("batch_size", 64), ("lr_base_batch", 16),
+                          ("val_fraction", 0.1), ("monitor", "loss"), ("patience", 12),
+                          ("min_epochs", 20), ("schedule", "cosine"), ("warmup_epochs", 2),
+                          ("bn_recalibrate", 16)),
         unet_train=(("val_fraction", 0.1), ("patience", 6), ("min_epochs", 8),
                     ("schedule", "cosine"), ("warmup_epochs", 1)),
     ),
