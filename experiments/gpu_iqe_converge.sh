@@ -11,7 +11,7 @@
 # Usage on the device machine (after installing the wheel into /tmp/site, as gpu_iqe_cv.sh):
 #   bash experiments/gpu_iqe_converge.sh "$OUT" [FOLDS=3] [BUDGET_S=1080]   (IQE_CLS_BATCH=32: other batch;
 #   IQE_EPOCHS, IQE_PATIENCE, IQE_CLS_MIN_EPOCHS, IQE_UNET_MIN_EPOCHS: 30, 6, 10, 8 by default;
-#   IQE_SKIP_UNETS=1: the classifiers only; IQE_MONITOR=loss: stop on the validation loss;
+#   IQE_SKIP_UNETS=1: the classifiers only; IQE_SKIP_CLS=1: the U-Nets only; IQE_MONITOR=loss: stop on the validation loss;
 #   IQE_BN_RECAL=K: the classifiers' BatchNorm statistics recomputed from K batches before each
 #   validation and for the kept weights, `--bn-recalibrate K`)
 # A CPU smoke of the same path at a tiny size (what experiments/results/cpu2_iqe_converge_smoke/
@@ -49,11 +49,13 @@ echo "simulate: $(( $(date +%s) - t0 )) s" | tee -a "$log"
 common=(--data "$data" --folds "$folds" --dtype "${IQE_DTYPE:-bfloat16}" --val-fraction 0.1
         --monitor "${IQE_MONITOR:-metric}" --schedule cosine --epochs "${IQE_EPOCHS:-30}" --patience "${IQE_PATIENCE:-6}"
         --no-progress "${model_args[@]}")
-timeout "${IQE_CLS_TIMEOUT:-560}" $py -m jaxus.cli eval-iqe "${common[@]}" --out "$out/classifiers" \
-  --configs "${IQE_CLS_CONFIGS:-ssop,bilinear}" --batch-size "${IQE_CLS_BATCH:-64}" --lr-scale linear --warmup-epochs 2 --min-epochs "${IQE_CLS_MIN_EPOCHS:-10}" \
-  --bn-recalibrate "${IQE_BN_RECAL:-0}" \
-  2>&1 | grep -v warp | tee -a "$log"
-echo "classifiers done: $(( $(date +%s) - t0 )) s" | tee -a "$log"
+if [[ "${IQE_SKIP_CLS:-0}" != 1 ]]; then
+  timeout "${IQE_CLS_TIMEOUT:-560}" $py -m jaxus.cli eval-iqe "${common[@]}" --out "$out/classifiers" \
+    --configs "${IQE_CLS_CONFIGS:-ssop,bilinear}" --batch-size "${IQE_CLS_BATCH:-64}" --lr-scale linear --warmup-epochs 2 --min-epochs "${IQE_CLS_MIN_EPOCHS:-10}" \
+    --bn-recalibrate "${IQE_BN_RECAL:-0}" \
+    2>&1 | grep -v warp | tee -a "$log"
+  echo "classifiers done: $(( $(date +%s) - t0 )) s" | tee -a "$log"
+fi
 left=$(( budget - ($(date +%s) - t0) ))
 (( left < 120 )) && left=120
 if [[ "${IQE_SKIP_UNETS:-0}" != 1 ]]; then

@@ -22,7 +22,10 @@
 #                      stopped them early on a noisy accuracy curve; issue 15)
 #   part_c3            part_c2 for RN50+SSoP with the BatchNorm statistics recalibrated from 16
 #                      batches before each validation (--bn-recalibrate 16; session 12 found the
-#                      running averages lagging the weights), the paper preset's classifier recipe
+#                      running averages lagging the weights), the paper preset's classifier recipe;
+#                      C3_CONFIGS=bilinear for RN50+BP, C3_DIR=NAME for another output folder
+#   part_c4            Table II only, longer: U-Nets ≤ 40 epochs, patience 8, not before epoch 10
+#                      (session 11's L_DC hit its 20-epoch cap still improving; issue 15)
 out=${1:?output dir}
 mkdir -p "$out"/{A,B,C,C2,D}
 export PYTHONPATH=${PYTHONPATH:-/tmp/site:$PWD} PYTHONUNBUFFERED=1
@@ -85,12 +88,22 @@ part_c2() {
 }
 
 part_c3() {
-  stamp "C3 start"
-  mkdir -p "$out/C3"
+  local d="${C3_DIR:-C3}"
+  stamp "$d start"
+  mkdir -p "$out/$d"
   XLA_PYTHON_CLIENT_PREALLOCATE=false IQE_EPOCHS=60 IQE_PATIENCE=12 IQE_CLS_MIN_EPOCHS=20 IQE_MONITOR=loss \
     IQE_BN_RECAL=16 IQE_CLS_TIMEOUT="${C3_TIMEOUT:-600}" IQE_SKIP_UNETS=1 IQE_CLS_CONFIGS="${C3_CONFIGS:-ssop}" \
-    bash $E/gpu_iqe_converge.sh "$out/C3" 3 720 > "$out/C3/run.log" 2>&1
-  stamp "C3 rc=$?"
+    bash $E/gpu_iqe_converge.sh "$out/$d" 3 720 > "$out/$d/run.log" 2>&1
+  stamp "$d rc=$?"
+}
+
+part_c4() {
+  stamp "C4 start"
+  mkdir -p "$out/C4"
+  XLA_PYTHON_CLIENT_PREALLOCATE=false IQE_EPOCHS=40 IQE_PATIENCE=8 IQE_UNET_MIN_EPOCHS=10 \
+    IQE_SKIP_CLS=1 IQE_UNET_CONFIGS=djb,dc bash $E/gpu_iqe_converge.sh "$out/C4" 3 "${C4_BUDGET:-600}" \
+    > "$out/C4/run.log" 2>&1
+  stamp "C4 rc=$?"
 }
 
 part_c() {

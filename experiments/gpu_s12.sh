@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# The device job left after session 12 (issues 15 and 11), parts of experiments/gpu_parts.sh, all on
+# one GPU at once (no preallocation), ≈ 15 min wall on an H100:
+#   1. the paper study with Table I's classifier recipe (B: ≤ 60 epochs, the validation loss with
+#      patience 12, BatchNorm statistics recomputed; session 12's study predates it and its
+#      classifier never output grade 5, so its q_c cells were void), then on its cached stages the
+#      baselines study (E) and issue 11's ablations (F), so that both tables have q_c in the loop;
+#   2. beside it: Table I's RN50+BP with the bilinear feature scaled to unit-RMS components
+#      (C5, part_c3 with C3_CONFIGS=bilinear; session 12's BP still underfit at 60 epochs), then
+#      Table II's U-Nets with a longer schedule (C4).
+# Usage: bash experiments/device_job.sh start 'bash experiments/gpu_s12.sh /tmp/job/out' wait 530
+set -u
+source "$(dirname "$0")/gpu_parts.sh" "${1:?output dir}"
+export XLA_PYTHON_CLIENT_PREALLOCATE=false
+( part_b && part_e && part_f ) & b=$!
+( C3_CONFIGS=bilinear C3_DIR=C5 part_c3; part_c4 ) & c=$!
+wait $b; wait $c
+stamp "all done"
