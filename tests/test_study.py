@@ -562,3 +562,10 @@ def test_methods_table_bootstrap_and_winner(tmp_path):
                           ["P0", "P1"], n_init)
     assert report.winners(s0).count("no method has an HQR sample") == 2
     assert "neither DK nor RBF has an HQR sample" in report._headline(s0)
+    # one HQR sample in 200 runs: the t-interval's lower end is -0.005, printed as 0.0, not "-0.0"
+    q0[0, 0, 0, 0, -1] = 0.9
+    s0 = report.summarise(q0, np.maximum.accumulate(q0, -1), q0, ["deep", "rbf", "turbo"], ["qc"],
+                          ["P0", "P1"], n_init)
+    assert -0.01 < s0["cells"][0]["hqr_samples_ci95"][0] < 0
+    for md in (report.methods_table(s0), report._table(s0)):
+        assert "0.0 [0.0, 0.0]" in md and "-0.0" not in md, md

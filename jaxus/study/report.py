@@ -182,11 +182,16 @@ def summarise(q, best_so_far, gt, methods, feedbacks, phantoms, n_init: int,
             "definitions": __doc__.split("Definitions", 1)[1].strip()}
 
 
+def _num(x: float, nd: int) -> str:
+    """``x`` to ``nd`` decimals, without the sign of a value that rounds to zero ("-0.0")."""
+    return f"{round(float(x), nd) + 0.0:.{nd}f}"
+
+
 def _fmt(v, nd=2):
     if v is None:
         return "–"
     if isinstance(v, float):
-        return f"{v:.{nd}f}"
+        return _num(v, nd)
     return str(v)
 
 
@@ -198,7 +203,7 @@ def _table(summary: dict) -> str:
         hq = _fmt(c["hqr_samples_mean"], 1)
         if "hqr_samples_ci95" in c:
             lo, hi = c["hqr_samples_ci95"]
-            hq += f" [{lo:.1f}, {hi:.1f}]"
+            hq += f" [{_num(lo, 1)}, {_num(hi, 1)}]"
         rows.append(f"| {c['phantom']} | {c['feedback']} | {c['method']} | {c['n_runs']} | {hq} | "
                     f"{_fmt(c['median_steps_to_first_hqr'], 1)} | "
                     f"{_fmt(c['share_reaching_hqr'])} | {_fmt(c['final_best_mean'], 3)} | "
@@ -239,7 +244,7 @@ def _ci(c: dict, key: str, nd: int) -> str:
     v = _fmt(c[key], nd)
     if key in c.get("boot_ci95", {}):
         lo, hi = c["boot_ci95"][key]
-        v += f" [{lo:.{nd}f}, {hi:.{nd}f}]"
+        v += f" [{_num(lo, nd)}, {_num(hi, nd)}]"
     return v
 
 
