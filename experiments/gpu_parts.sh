@@ -6,6 +6,7 @@
 #                      cold compile apart from the run, with the quality reached (issue 12)
 #   part_a2            the paper-size closed loop at 10 002 runs with its peak device memory, else
 #                      3 000, else 2 004 (issue 12)
+#   part_a3 [R]        part_a2 at one size, 6 x R runs (default 4 500), to bracket the largest that fits
 #   part_b             the paper study, --preset paper --runs 100 (issue 15)
 #   part_c             Tables I/II to convergence, 3 folds (gpu_iqe_converge.sh; issue 15)
 #   part_d1            the paper-size closed loop (60 DK runs) cold, then warm from the exported
@@ -53,6 +54,13 @@ part_a2() {
     stamp "A2 runs=$((6 * r)) rc=$rc"
     [ "$rc" = 0 ] && break
   done
+}
+
+part_a3() {  # [RUNS_PER_CELL=750]: one more size of part_a2, between its 3 000 (ran) and 10 002 (did not)
+  local r=${1:-750}
+  timeout 420 python $E/bench_closed_loop.py --runs "$r" --kernel deep --repeats 1 --no-compile-cache \
+    --out "$out/A/closed_loop_$((6 * r)).json" 2>&1 | quiet | tail -30 > "$out/A/closed_loop_$((6 * r)).log"
+  stamp "A3 runs=$((6 * r)) rc=${PIPESTATUS[0]}"
 }
 
 study_into() {  # NAME ARGS...: one `jaxus study` into /tmp/study, its outputs copied to OUT/B/NAME

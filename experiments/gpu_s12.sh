@@ -7,7 +7,9 @@
 #      baselines study (E) and issue 11's ablations (F), so that both tables have q_c in the loop;
 #   2. beside it: Table I's RN50+BP with the bilinear feature scaled to unit-RMS components
 #      (C5, part_c3 with C3_CONFIGS=bilinear; session 12's BP still underfit at 60 epochs), then
-#      Table II's U-Nets with a longer schedule (C4).
+#      Table II's U-Nets with a longer schedule (C4);
+#   3. alone, last: the paper-size closed loop at 4 500 runs (A3; session 12 ran 3 000 in 48.5 GB
+#      and 10 002 did not compile), ≈ 4 min.
 # Usage: bash experiments/device_job.sh start 'bash experiments/gpu_s12.sh /tmp/job/out' wait 530
 set -u
 source "$(dirname "$0")/gpu_parts.sh" "${1:?output dir}"
@@ -15,4 +17,5 @@ export XLA_PYTHON_CLIENT_PREALLOCATE=false
 ( part_b && part_e && part_f ) & b=$!
 ( C3_CONFIGS=bilinear C3_DIR=C5 part_c3; part_c4 ) & c=$!
 wait $b; wait $c
+( unset XLA_PYTHON_CLIENT_PREALLOCATE; part_a3 750 )  # last, alone, as part_a2 ran: 4 500 runs
 stamp "all done"
