@@ -7,6 +7,8 @@
 #   part_a2            the paper-size closed loop at 10 002 runs with its peak device memory, else
 #                      3 000, else 2 004 (issue 12)
 #   part_a3 [R]        part_a2 at one size, 6 x R runs (default 4 500), to bracket the largest that fits
+#   part_g             determinism: simulate 300 images and a 2-fold, 3-epoch eval-iqe twice each,
+#                      with and without XLA's deterministic GPU ops (`--deterministic`)
 #   part_b             the paper study, --preset paper --runs 100 (issue 15)
 #   part_c             Tables I/II to convergence, 3 folds (gpu_iqe_converge.sh; issue 15)
 #   part_d1            the paper-size closed loop (60 DK runs) cold, then warm from the exported
@@ -61,6 +63,41 @@ part_a3() {  # [RUNS_PER_CELL=750]: one more size of part_a2, between its 3 000 
   timeout 420 python $E/bench_closed_loop.py --runs "$r" --kernel deep --repeats 1 --no-compile-cache \
     --out "$out/A/closed_loop_$((6 * r)).json" 2>&1 | quiet | tail -30 > "$out/A/closed_loop_$((6 * r)).log"
   stamp "A3 runs=$((6 * r)) rc=${PIPESTATUS[0]}"
+}
+
+part_g() {  # is a seeded run bit-reproducible on the GPU, with and without --deterministic?
+  # (G_N, G_SIZE, G_DTYPE, G_MODEL_ARGS: a smaller smoke of the same path on the CPU)
+  local d="$out/G" tag mode n=${G_N:-300} size=${G_SIZE:-224}
+  mkdir -p "$d"
+  stamp "G start"
+  for tag in a b; do
+    timeout 150 python $E/simulate_npz.py --n "$n" --size "$size" --out "/tmp/g_plain_$tag.npz" 2>&1 | tail -1
+    XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_deterministic_ops=true" timeout 150 python $E/simulate_npz.py \
+      --n "$n" --size "$size" --out "/tmp/g_det_$tag.npz" 2>&1 | tail -1
+    for mode in plain det; do
+      # shellcheck disable=SC2046,SC2086
+      timeout 200 python -m jaxus.cli eval-iqe --data /tmp/g_det_a.npz --folds 2 --epochs 3 \
+        --configs ssop --dtype "${G_DTYPE:-bfloat16}" --batch-size 64 --lr-scale linear \
+        --val-fraction 0.1 --bn-recalibrate 4 --no-progress --out "$d/${mode}_$tag" \
+        ${G_MODEL_ARGS:-} $([ $mode = det ] && echo --deterministic) 2>&1 | quiet | tail -3
+    done
+  done > "$d/run.log" 2>&1
+  python - "$d" >> "$d/run.log" 2>&1 <<'PY'
+import json, sys
+import numpy as np
+d = sys.argv[1]
+res = {}
+for mode in ("plain", "det"):
+    a, b = (np.load(f"/tmp/g_{mode}_{t}.npz") for t in "ab")
+    res[f"simulate_{mode}_identical"] = all(np.array_equal(a[k], b[k]) for k in a.files)
+    fa, fb = (json.load(open(f"{d}/{mode}_{t}/folds.json")) for t in "ab")
+    la, lb = (np.array([x["loss"] for x in f["training"]["ssop"]]) for f in (fa, fb))
+    res[f"eval_iqe_{mode}_identical"] = fa["folds"] == fb["folds"] and np.array_equal(la, lb)
+    res[f"eval_iqe_{mode}_max_loss_diff"] = float(np.max(np.abs(la - lb)))
+json.dump(res, open(f"{d}/determinism.json", "w"), indent=1)
+print(res)
+PY
+  stamp "G done"
 }
 
 study_into() {  # NAME ARGS...: one `jaxus study` into /tmp/study, its outputs copied to OUT/B/NAME

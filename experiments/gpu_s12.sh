@@ -9,7 +9,8 @@
 #      (C5, part_c3 with C3_CONFIGS=bilinear; session 12's BP still underfit at 60 epochs), then
 #      Table II's U-Nets with a longer schedule (C4);
 #   3. alone, last: the paper-size closed loop at 4 500 runs (A3; session 12 ran 3 000 in 48.5 GB
-#      and 10 002 did not compile), ≈ 4 min.
+#      and 10 002 did not compile), ≈ 4 min; then G: the same seed twice, with and without
+#      --deterministic (XLA's deterministic GPU ops), for the simulator and IQE training, ≈ 3 min.
 # Usage: bash experiments/device_job.sh start 'bash experiments/gpu_s12.sh /tmp/job/out' wait 530
 set -u
 source "$(dirname "$0")/gpu_parts.sh" "${1:?output dir}"
@@ -18,4 +19,5 @@ export XLA_PYTHON_CLIENT_PREALLOCATE=false
 ( C3_CONFIGS=bilinear C3_DIR=C5 part_c3; part_c4 ) & c=$!
 wait $b; wait $c
 ( unset XLA_PYTHON_CLIENT_PREALLOCATE; part_a3 750 )  # last, alone, as part_a2 ran: 4 500 runs
+part_g   # is a seeded GPU run bit-reproducible, with and without --deterministic? ≈ 3 min
 stamp "all done"

@@ -17,9 +17,29 @@ def build_parser() -> argparse.ArgumentParser:
     _add_iqe(sub)
     _add_study(sub)
     _add_scan(sub)
-    for command in sub.choices.values():  # every command compiles: all share the cache flags
+    for command in sub.choices.values():  # every command compiles: all share these flags
         _add_compile_cache_args(command)
+        command.add_argument("--deterministic", action="store_true",
+                             help="bit-reproducible GPU runs: XLA's deterministic GPU kernels "
+                                  "(--xla_gpu_deterministic_ops; slower). Without it the same "
+                                  "seed can give other numbers on a GPU; CPU runs are unaffected")
     return parser
+
+
+DETERMINISTIC_FLAG = "--xla_gpu_deterministic_ops=true"
+
+
+def _set_deterministic(args) -> None:
+    """Add XLA's deterministic-GPU flag to ``XLA_FLAGS``: read when the backend starts (the first
+    computation), so this works although importing the subcommands has imported jax."""
+    if getattr(args, "deterministic", False):
+        from jax._src import xla_bridge  # no public "has the backend started?"
+
+        if getattr(xla_bridge, "backends_are_initialized", lambda: False)():
+            raise SystemExit("jaxus: --deterministic must be set before JAX starts its backend")
+        flags = os.environ.get("XLA_FLAGS", "")
+        if DETERMINISTIC_FLAG not in flags:
+            os.environ["XLA_FLAGS"] = f"{flags} {DETERMINISTIC_FLAG}".strip()
 
 
 def _add_compile_cache_args(p) -> None:
@@ -291,6 +311,7 @@ def main(argv: list[str] | None = None) -> int:
     missing file) prints one line ``jaxus <command>: <message>`` on stderr and returns 2; the
     messages name the file and what is allowed (set ``JAXUS_TRACEBACK=1`` for the traceback)."""
     args = build_parser().parse_args(argv)
+    _set_deterministic(args)
     _enable_compile_cache(args)
     try:
         return int(args.func(args) or 0)

@@ -209,3 +209,27 @@ def test_exported_is_off_without_a_cache_directory():
     fn = _program(_Config(2, 0.5))
     call, how = compile_cache.exported(fn, (jnp.ones(3),), key="k")
     assert how == "off" and call is fn
+
+
+def test_deterministic_flag_reaches_xla_before_the_backend_starts():
+    """--deterministic adds XLA's flag once, XLA accepts it (a misspelt flag aborts the process),
+    and setting it after the backend has started is refused instead of silently ignored."""
+    import argparse
+    import os
+    import subprocess
+    import sys
+
+    code = ("import argparse, os; from jaxus import cli; import jax.numpy as jnp\n"
+            "a = cli.build_parser().parse_args(['train-iqe', '--kind', 'unet', '--data', 'd',"
+            " '--out', 'o', '--deterministic'])\n"
+            "cli._set_deterministic(a); cli._set_deterministic(a)\n"
+            "print(float(jnp.arange(4.0).sum())); print(os.environ['XLA_FLAGS'])\n")
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"} | {"JAX_PLATFORMS": "cpu"}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    total, flags = r.stdout.split("\n")[:2]
+    assert float(total) == 6.0 and flags.split() == [cli.DETERMINISTIC_FLAG]
+    jnp.zeros(1).block_until_ready()  # this process's backend is up
+    with pytest.raises(SystemExit, match="before JAX starts"):
+        cli._set_deterministic(argparse.Namespace(deterministic=True))
