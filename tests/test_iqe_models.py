@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,7 +21,7 @@ from jaxus.iqe_flax import (
     save_estimator,
 )
 from jaxus.iqe_flax import losses as L
-from jaxus.iqe_flax.pooling import bilinear_pool, covariance
+from jaxus.iqe_flax.pooling import BilinearPool, bilinear_pool, covariance
 from jaxus.iqe_flax.transforms import adaptive_avg_pool_matrix, preprocess
 
 INP = InputConfig(size=32)
@@ -86,6 +88,50 @@ def test_bilinear_pool_matches_numpy():
     g = xf.T @ xf / 12
     s = (np.sign(g) * np.sqrt(np.abs(g))).ravel()
     assert_allclose(bilinear_pool(jnp.asarray(x, jnp.float32)), s / np.linalg.norm(s))
+
+
+@pytest.mark.parametrize("n", [5, 12])
+def test_bilinear_pool_module_gain_matches_numpy(n):
+    # f = s · v/‖v‖ with v = vec(sign(G)√|G|), G = XᵀX/(hw), so ‖f‖ = s for any input
+    rng = np.random.default_rng(n)
+    x = rng.normal(size=(2, 3, 4, n)) * rng.uniform(0.1, 10, size=(2, 1, 1, 1))
+    ref = []
+    for xb in x:
+        xf = xb.reshape(-1, n)
+        g = xf.T @ xf / len(xf)
+        v = (np.sign(g) * np.sqrt(np.abs(g))).ravel()
+        ref.append(v / np.linalg.norm(v))
+    ref = np.stack(ref)
+    xj = jnp.asarray(x, jnp.float32)
+    for gain in (1.0, 8.0, float(n)):
+        mod = BilinearPool(scale=gain)
+        f = mod.apply(mod.init(jax.random.key(0), xj, False), xj, False)
+        assert_allclose(f, gain * ref)
+        np.testing.assert_allclose(np.linalg.norm(np.asarray(f), axis=1), gain, rtol=1e-5)
+    assert BilinearPool().scale == 8.0
+
+
+def test_bilinear_scale_default_validation_and_legacy_load(tiny, tmp_path):
+    from jaxus.iqe_flax import ClassifierConfig
+
+    assert ClassifierConfig().bilinear_scale == 8.0
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="bilinear_scale"):
+            ClassifierConfig(pooling="bilinear", bilinear_scale=bad)
+    # an estimator saved before the field existed was trained with s = 1: it must load with 1
+    # (not with the new default, which would multiply its logits' feature term by 8)
+    m, v = tiny["classifier-bilinear"]
+    path = save_estimator(tmp_path / "old", "classifier-bilinear", m.config, v)
+    meta = json.loads((path / "meta.json").read_text())
+    del meta["config"]["bilinear_scale"]
+    (path / "meta.json").write_text(json.dumps(meta))
+    m2, v2, _ = load_estimator(path)
+    assert m2.config.bilinear_scale == 1.0
+    x = jax.random.normal(jax.random.key(3), (2, 32, 32, 3))
+    old = build_model("classifier-bilinear", default_config(
+        "classifier-bilinear", **TINY["classifier-bilinear"], bilinear_scale=1.0))
+    assert_allclose(jax.jit(m2.apply)(v2, x), jax.jit(old.apply)(v, x))
+    assert not np.allclose(jax.jit(m.apply)(v, x), jax.jit(old.apply)(v, x))
 
 
 @pytest.mark.parametrize("n_in,n_out", [(7, 8), (14, 8), (8, 8), (5, 2)])

@@ -89,6 +89,51 @@ def test_defaults_give_the_numbers_of_the_code_before(kind):
     assert mean_abs == pytest.approx(ref_abs, rel=1e-5)
 
 
+def test_bilinear_scale_lets_sgd_at_the_recipes_rate_train_bp():
+    # issue 15: RN50+BP's unit-norm feature (s = 1) gives its dense head a function-space rate of
+    # η (pooling.BilinearPool), so at the recipe's peak rate (SGD 2e-2, momentum 0.9, batch 64 =
+    # 5e-3 × 64/16) 30 full-batch steps on one fixed batch barely move the loss; the default gain
+    # s = 8 (rate 64 η) fits it. Measured: the loss falls by 4 % (s = 1) and by 75 % (s = 8)
+    images, grades, _ = tiny_data()
+    x, y = jnp.asarray(images), jnp.asarray(grades - 1)
+    cfg = train.TrainConfig(batch_size=len(images), lr=2e-2, schedule="cosine", epochs=10**4,
+                            flip=False)  # ~constant rate, no warm-up
+    drop = {}
+    for scale in (1.0, 8.0):
+        m = build_model("classifier-bilinear", default_config(
+            "classifier-bilinear", stage_sizes=(1,), width=4, input=INP, bilinear_scale=scale))
+        v = train.init_variables(m, 0)
+        tx = train.make_optimizer(cfg, 1)
+        st = train.TrainState(v["params"], v["batch_stats"], tx.init(v["params"]),
+                              jnp.zeros((), jnp.int32))
+        step = train.make_train_step(m, cfg, 1, False)
+        losses = []
+        for _ in range(30):
+            st, loss = step(st, x, y, jax.random.key(0))
+            losses.append(float(loss))
+        drop[scale] = 1 - losses[-1] / losses[0]
+    assert drop[1.0] < 0.1, drop
+    assert drop[8.0] > 0.5, drop
+
+
+def test_model_fingerprint_unchanged_where_bilinear_scale_changes_nothing():
+    # checkpoints of ssop/gap models, and of BP with s = 1, written before bilinear_scale existed
+    # must still resume: run_fingerprint's model hash, recorded with the code of a549b6a
+    # (`git archive a549b6a jaxus`, same configs), is unchanged; BP at the new default differs
+    images, grades, _ = tiny_data(1)
+    want = {("classifier-ssop", 8.0): "d21607e2f0050aa7",
+            ("classifier-bilinear", 1.0): "b0665b9f81bbe2a3"}
+    kw = {"classifier-ssop": TINY["classifier-ssop"],
+          "classifier-bilinear": dict(stage_sizes=(1,), width=4, input=INP)}
+    for (kind, scale), digest in want.items():
+        m = build_model(kind, default_config(kind, **kw[kind], bilinear_scale=scale))
+        assert train.run_fingerprint(m, images, grades, grades, train.TrainConfig())["model"] == digest
+    m = build_model("classifier-bilinear", default_config("classifier-bilinear",
+                                                          **kw["classifier-bilinear"]))
+    fp = train.run_fingerprint(m, images, grades, grades, train.TrainConfig())["model"]
+    assert fp != want[("classifier-bilinear", 1.0)]
+
+
 def test_default_optimizer_is_usqnets_recipe_written_out():
     # the default chain against the recipe in NumPy: SGD with momentum 0.9 at 5e-3 on g + 5e-4 p,
     # the update scaled by 0.1 on the step that completes the 10th epoch (3 steps here) whose mean

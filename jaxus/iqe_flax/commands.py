@@ -24,6 +24,9 @@ def _model_args(p) -> None:
                    help="compute dtype (parameters stay float32)")
     p.add_argument("--stages", default="3,4,6,3", help="ResNet bottleneck blocks per stage")
     p.add_argument("--width", type=int, default=64, help="ResNet stem width")
+    p.add_argument("--bilinear-scale", type=float, default=None, metavar="S",
+                   help="RN50+BP: norm of the bilinear feature (default 8; 1: the plain L2 norm "
+                        "of jaxus before this option)")
     p.add_argument("--unet-width", type=int, default=64, help="U-Net first-level filters")
     p.add_argument("--unet-depth", type=int, default=4, help="U-Net down-samplings")
     p.add_argument("--epochs", type=int, default=100)
@@ -105,8 +108,11 @@ def _overrides(args, kind: str) -> dict:
         size=args.size, channels=1, mean=(0.449,), std=(0.226,))
     if kind == "unet":
         return dict(width=args.unet_width, depth=args.unet_depth, dtype=args.dtype, input=inp)
-    return dict(stage_sizes=tuple(int(s) for s in args.stages.split(",")), width=args.width,
+    over = dict(stage_sizes=tuple(int(s) for s in args.stages.split(",")), width=args.width,
                 dtype=args.dtype, input=inp)
+    if getattr(args, "bilinear_scale", None) is not None:
+        over["bilinear_scale"] = args.bilinear_scale
+    return over
 
 
 def _train_overrides(args) -> dict:

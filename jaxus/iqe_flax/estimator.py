@@ -53,11 +53,23 @@ def default_config(kind: str, **overrides):
     return ClassifierConfig(pooling=pooling, **overrides)
 
 
+# ClassifierConfig fields added after estimators were first saved, with the value that gives the
+# model of the code before them: a saved config without the field was trained that way (the
+# field's default for new models may differ)
+_CLASSIFIER_LEGACY = {"bilinear_scale": 1.0}
+
+
 def config_from_dict(kind: str, d: dict[str, Any]):
-    """Inverse of ``dataclasses.asdict`` for the config of ``kind`` (JSON lists become tuples)."""
+    """Inverse of ``dataclasses.asdict`` for the config of ``kind`` (JSON lists become tuples).
+
+    A classifier config written before a field of ``_CLASSIFIER_LEGACY`` existed gets that field's
+    legacy value (``bilinear_scale=1``), not the current default, so it rebuilds the model
+    its weights were trained for.
+    """
     _check_kind(kind)
-    cls = UNetConfig if kind == "unet" else ClassifierConfig
-    return cls(**d)
+    if kind == "unet":
+        return UNetConfig(**d)
+    return ClassifierConfig(**{**_CLASSIFIER_LEGACY, **d})
 
 
 def build_model(kind: str, config=None):

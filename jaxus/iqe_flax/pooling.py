@@ -8,7 +8,8 @@ USQNet code, itself the spatial variant of GSoP-Net, Gao et al. 2019):
     BN over rows -> row-wise grouped conv (kernel 1×M, 4 per row -> 4M) -> ReLU -> 1×1 conv -> M
     w = sigmoid(.) reshaped (g, g), resized to (h, w);  V = X ⊙ w   (each position reweighted)
 
-Bilinear pooling (B-CNN; Song et al. 2022): G = XᵀX / (hw) (N, N), signed square root, L2 norm.
+Bilinear pooling (B-CNN; Song et al. 2022): G = XᵀX / (hw) (N, N), signed square root, L2 norm,
+then a constant gain s (``BilinearPool.scale``, default 8; see there).
 """
 
 from __future__ import annotations
@@ -90,11 +91,29 @@ def bilinear_pool(x: jax.Array, eps: float = 1e-8) -> jax.Array:
 
 
 class BilinearPool(nn.Module):
-    """(B, h, w, N) -> (B, C''²) bilinear features; optional 1×1 reduction to C'' channels first."""
+    """(B, h, w, N) -> (B, N²) bilinear features of constant norm ``scale``.
+
+    With X the (hw, N) features (after the optional 1×1 reduction to N = ``channels``)::
+
+        G = XᵀX / (hw),   v = vec(sign(G) √|G|),   f = s · v / ‖v‖     (‖f‖ = s for every input)
+
+    The gain s sets how fast SGD trains the dense head on top (lecun-normal kernel W, bias b):
+    a step of rate η on one example's cross-entropy changes the logits of any f' by
+    −η (p − y)(f·f' + 1) = −η (p − y)(s² cos(f, f') + 1): the head's rate in function space is
+    η s², whatever N (the unit norm removes the dimension). At s = 1 (B-CNN's plain L2 norm, the
+    code before this option) that is η, against ‖f‖² ≈ 75 for RN50+SSoP's and ≈ 316 for a
+    global-average-pooled ResNet50's head input at init (224², measured): the head barely moves
+    at the recipe's rate, and B-CNN trains its classifier first, at a far larger rate, for this
+    reason (Lin et al. 2015). The default s = 8 (s² = 64) puts the head near RN50+SSoP's rate;
+    much larger gains (s² ≳ 2 000 at η = 2e-2 with momentum 0.9, experiments/bp_scale_probe.py)
+    blow the loss up in the first epochs, as the features of all images are nearly parallel
+    (cos ≈ 0.95) and the common direction gets the whole gain.
+    """
 
     channels: int | None = None
     dtype: str = "float32"
     bn_momentum: float = 0.9
+    scale: float = 8.0
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
@@ -103,4 +122,4 @@ class BilinearPool(nn.Module):
             x = nn.BatchNorm(use_running_average=not train, momentum=self.bn_momentum,
                              dtype=jnp.dtype(self.dtype))(x)
             x = nn.relu(x)
-        return jax.vmap(bilinear_pool)(x)
+        return jax.vmap(bilinear_pool)(x) * jnp.float32(self.scale)

@@ -16,6 +16,7 @@ compute dtype.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import flax.linen as nn
 import jax
@@ -39,6 +40,10 @@ class ClassifierConfig:
       pooling: "ssop" | "bilinear" | "gap".
       ssop_channels, ssop_grid: SSoP reduction channels (128) and pooled grid (8×8), from USQNet.
       bilinear_channels: optional 1×1 reduction before bilinear pooling (None: all channels).
+      bilinear_scale: the norm s > 0 of the bilinear feature, f = s·v/‖v‖
+        (:class:`jaxus.iqe_flax.pooling.BilinearPool`): the head's SGD rate in function space is
+        η s², independent of the channel count. Default 8; 1 is the plain L2 norm of the code
+        before this field (what a saved config without the field is loaded with).
       num_classes: 5 quality grades.
       dtype: compute dtype ("float32" or "bfloat16"); parameters stay float32.
       bn_momentum: running-average momentum of BatchNorm, 0.9 = PyTorch's default 0.1 (USQNet
@@ -52,6 +57,7 @@ class ClassifierConfig:
     ssop_channels: int = 128
     ssop_grid: int = 8
     bilinear_channels: int | None = None
+    bilinear_scale: float = 8.0
     num_classes: int = NUM_CLASSES
     dtype: str = "float32"
     bn_momentum: float = 0.9
@@ -63,6 +69,18 @@ class ClassifierConfig:
             object.__setattr__(self, "input", InputConfig(**self.input))
         if self.pooling not in ("ssop", "bilinear", "gap"):
             raise ValueError(f"pooling must be ssop|bilinear|gap, got {self.pooling!r}")
+        object.__setattr__(self, "bilinear_scale", float(self.bilinear_scale))
+        if not (math.isfinite(self.bilinear_scale) and self.bilinear_scale > 0):
+            raise ValueError(f"bilinear_scale must be finite and > 0, got {self.bilinear_scale!r}")
+
+    def __repr__(self) -> str:
+        # the dataclass repr, less bilinear_scale where it changes nothing (pooling "ssop" or
+        # "gap") or is the behaviour from before the field (1): train.run_fingerprint hashes
+        # repr(model), so checkpoints of those models written before the field still resume
+        skip = self.pooling != "bilinear" or self.bilinear_scale == 1.0
+        items = ", ".join(f"{f.name}={getattr(self, f.name)!r}" for f in dataclasses.fields(self)
+                          if f.repr and not (skip and f.name == "bilinear_scale"))
+        return f"{type(self).__qualname__}({items})"
 
 
 class Bottleneck(nn.Module):
@@ -130,7 +148,8 @@ class Classifier(nn.Module):
             f = ssop(f, train)
             f = f.astype(jnp.float32).mean(axis=(1, 2))
         elif c.pooling == "bilinear":
-            f = BilinearPool(c.bilinear_channels, c.dtype, c.bn_momentum, name="bilinear")(f, train)
+            f = BilinearPool(c.bilinear_channels, c.dtype, c.bn_momentum, c.bilinear_scale,
+                             name="bilinear")(f, train)
         else:
             f = f.astype(jnp.float32).mean(axis=(1, 2))
         return nn.Dense(c.num_classes, name="head")(f).astype(jnp.float32)
