@@ -5,8 +5,9 @@
 #      patience 12, BatchNorm statistics recomputed; session 12's study predates it and its
 #      classifier never output grade 5, so its q_c cells were void), then on its cached stages the
 #      baselines study (E) and issue 11's ablations (F), so that both tables have q_c in the loop;
-#   2. beside it: Table I's RN50+BP with the bilinear feature scaled to unit-RMS components
-#      (C5, part_c3 with C3_CONFIGS=bilinear; session 12's BP still underfit at 60 epochs), then
+#   2. beside it: Table I's RN50+BP with the bilinear feature scaled to norm 8 (the default
+#      bilinear_scale since session 13; C5, part_c3 with C3_CONFIGS=bilinear; session 12's BP, at
+#      norm 1, still underfit at 60 epochs), then
 #      Table II's U-Nets with a longer schedule (C4);
 #   3. alone, last: the paper-size closed loop at 4 500 runs (A3; session 12 ran 3 000 in 48.5 GB
 #      and 10 002 did not compile), ≈ 4 min; then G: the same seed twice, with and without
