@@ -341,6 +341,18 @@ def test_cross_validation_cut_short_resumes_to_the_uninterrupted_numbers(ds, tmp
     other = data.Arrays(a.images[::-1].copy(), a.grades[::-1].copy(), None, a.ids, a.split)
     with pytest.raises(cv.ResumeMismatch, match="data_sha256"):
         cv.run_cv(other, resume=saved["res"], **kw)
+    # the same overrides, but results of code whose defaults built another model (here: RN50+BP's
+    # feature gain of before session 13) or of code that did not record the full settings
+    eff = saved["res"]["config"]["effective"]["ssop"]
+    assert "ClassifierConfig(" in eff["model"] and "TrainConfig(" in eff["train"]
+    older = json.loads(json.dumps(saved["res"]))
+    older["config"]["effective"]["ssop"]["model"] = eff["model"].replace("bn_momentum=0.9",
+                                                                         "bn_momentum=0.99")
+    with pytest.raises(cv.ResumeMismatch, match="effective"):
+        cv.run_cv(a, resume=older, **kw)
+    del older["config"]["effective"]
+    with pytest.raises(cv.ResumeMismatch, match="full settings"):
+        cv.run_cv(a, resume=older, **kw)
 
 
 def test_cli_train_then_score(ds, tmp_path, capsys):

@@ -71,10 +71,28 @@ def data_fingerprint(arrays) -> str:
     return h.hexdigest()
 
 
+def _model_and_train_config(name: str, model_overrides: dict, train_overrides: dict, seed: int):
+    """(kind, model config, TrainConfig) of CV configuration ``name``, as every fold builds it."""
+    kind, loss = CV_CONFIGS[name]
+    mo = dict(model_overrides)
+    if kind == "unet":
+        mo = {k: v for k, v in mo.items() if k in ("dtype", "input", "bn_momentum")}
+        mo.update(model_overrides.get("unet", {}))
+    else:
+        mo.pop("unet", None)
+    tcfg = default_train_config(kind, **{**train_overrides, "loss": loss, "seed": seed})
+    return kind, default_config(kind, **mo), tcfg
+
+
 def _resume_from(res: dict, previous: dict) -> int:
     """Copy ``previous``'s finished folds into ``res``; returns their number."""
     new = json.loads(json.dumps(res["config"]))  # as the stored one went through JSON
     old = previous.get("config", {})
+    if "effective" not in old:
+        raise ResumeMismatch(
+            "the results there were written before folds.json recorded each model's full "
+            "settings, so a changed default (e.g. bilinear_scale) cannot be ruled out; start over "
+            "with --fresh or give another --out")
     keys = [k for k in new if k != "folds_done"]
     differ = [k for k in keys if old.get(k) != new[k]]
     if differ:
@@ -161,6 +179,12 @@ def run_cv(arrays, folds: int = 10, configs=tuple(CV_CONFIGS), model_overrides=N
                      "n_images": len(arrays), "model_overrides": _jsonable(model_overrides),
                      "train_overrides": train_overrides, "configs": list(configs),
                      "data_sha256": data_fingerprint(arrays), "folds_done": 0}
+    # the settings every model is actually built and trained with, defaults included, so that a
+    # resume by code with other defaults is refused (the overrides above are only what was asked)
+    res["config"]["effective"] = {
+        n: {"model": repr(c), "train": repr(t)}
+        for n in configs for _, c, t in [_model_and_train_config(n, model_overrides,
+                                                                  train_overrides, seed)]}
     start = 0
     if resume is not None:
         start = _resume_from(res, resume)
@@ -169,16 +193,9 @@ def run_cv(arrays, folds: int = 10, configs=tuple(CV_CONFIGS), model_overrides=N
         if f < start:
             continue
         for name in configs:
-            kind, loss = CV_CONFIGS[name]
-            mo = dict(model_overrides)
-            if kind == "unet":
-                mo = {k: v for k, v in mo.items() if k in ("dtype", "input", "bn_momentum")}
-                mo.update(model_overrides.get("unet", {}))
-            else:
-                mo.pop("unet", None)
-            model = build_model(kind, default_config(kind, **mo))
-            tcfg = default_train_config(kind, **{**train_overrides, "loss": loss,
-                                                 "seed": seed + f})
+            kind, mcfg, tcfg = _model_and_train_config(name, model_overrides, train_overrides,
+                                                       seed + f)
+            model = build_model(kind, mcfg)
             t0 = time.perf_counter()
             if kind == "unet":
                 if arrays.masks is None:
