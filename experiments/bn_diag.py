@@ -19,7 +19,8 @@ Session 12's runs (session-12 notes in docs/iqe.md), on 800 simulated 64² image
     python experiments/bn_diag.py --data diag/ds64.npz --lr-base-batch 0 --epochs 30 --out lr5e-3.json
     python experiments/bn_diag.py --data diag/ds64.npz --opt adam --lr 1e-3 --lr-base-batch 0 --epochs 30 \
         --out adam.json
-    python experiments/bn_diag.py --data diag/ds64.npz --kind classifier-bilinear --epochs 24 --out bil.json
+    python experiments/bn_diag.py --data diag/ds64.npz --kind classifier-bilinear --bilinear-scale 1 \
+        --epochs 24 --out bil.json
 
 Results: experiments/results/cpu2_s12_bn_diag/ (JSON and logs; fit_check.log is ``train.fit``
 with ``bn_recalibrate`` 0 vs 8 on the same data, 12 epochs).
@@ -48,6 +49,8 @@ def parse(argv=None):
     ap.add_argument("--width", type=int, default=16)
     ap.add_argument("--dtype", default="float32")
     ap.add_argument("--bn-momentum", type=float, default=0.9)
+    ap.add_argument("--bilinear-scale", type=float, default=None,
+                    help="RN50+BP's feature norm (default: the code's, 8; session 12's bil.json: 1)")
     ap.add_argument("--epochs", type=int, default=25)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--opt", default="sgd")
@@ -65,8 +68,10 @@ def main(argv=None):
     a = parse(argv)
     d = np.load(a.data)
     images, grades = d["images"], d["grades"]
+    extra = {} if a.bilinear_scale is None else {"bilinear_scale": a.bilinear_scale}
     cfg = default_config(a.kind, stage_sizes=tuple(int(s) for s in a.stages.split(",")), width=a.width,
-                         dtype=a.dtype, bn_momentum=a.bn_momentum, input=InputConfig(size=images.shape[1]))
+                         dtype=a.dtype, bn_momentum=a.bn_momentum, input=InputConfig(size=images.shape[1]),
+                         **extra)
     model = build_model(a.kind, cfg)
     tc = T.TrainConfig(epochs=a.epochs, batch_size=a.batch, optimizer=a.opt, lr=a.lr,
                        weight_decay=a.wd, schedule=a.schedule, warmup_epochs=a.warmup,

@@ -20,6 +20,8 @@
 #                      (issue 11; run after part_b, in the same study directory)
 #   part_f             the ablations of issue 11 (experiments/ablations.sh) on part_b's cached
 #                      stages (run after part_b)
+#   (RN50+BP in part_c, part_c2 and part_c3 is at the code's bilinear_scale: 1 up to session 12's
+#   runs, 8 since session 13; IQE_MODEL_ARGS="--bilinear-scale 1" gives the earlier model)
 #   part_c2            Table I only, longer: classifiers ≤ 60 epochs, early stopping on the
 #                      validation loss, patience 12, not before epoch 20 (session 11's part_c
 #                      stopped them early on a noisy accuracy curve; issue 15)
@@ -78,7 +80,8 @@ part_g() {  # is a seeded run bit-reproducible on the GPU, with and without --de
       # shellcheck disable=SC2046,SC2086
       timeout 200 python -m jaxus.cli eval-iqe --data /tmp/g_det_a.npz --folds 2 --epochs 3 \
         --configs ssop --dtype "${G_DTYPE:-bfloat16}" --batch-size 64 --lr-scale linear \
-        --val-fraction 0.1 --bn-recalibrate 4 --no-progress --out "$d/${mode}_$tag" \
+        --val-fraction 0.1 --bn-recalibrate 4 --no-progress --no-compile-cache --fresh \
+        --out "$d/${mode}_$tag" \
         ${G_MODEL_ARGS:-} $([ $mode = det ] && echo --deterministic) 2>&1 | quiet | tail -3
     done
   done > "$d/run.log" 2>&1
@@ -87,13 +90,21 @@ import json, sys
 import numpy as np
 d = sys.argv[1]
 res = {}
-for mode in ("plain", "det"):
-    a, b = (np.load(f"/tmp/g_{mode}_{t}.npz") for t in "ab")
-    res[f"simulate_{mode}_identical"] = all(np.array_equal(a[k], b[k]) for k in a.files)
-    fa, fb = (json.load(open(f"{d}/{mode}_{t}/folds.json")) for t in "ab")
-    la, lb = (np.array([x["loss"] for x in f["training"]["ssop"]]) for f in (fa, fb))
-    res[f"eval_iqe_{mode}_identical"] = fa["folds"] == fb["folds"] and np.array_equal(la, lb)
-    res[f"eval_iqe_{mode}_max_loss_diff"] = float(np.max(np.abs(la - lb)))
+for mode in ("plain", "det"):  # each comparison on its own: a missing or cut run loses only itself
+    try:
+        a, b = (np.load(f"/tmp/g_{mode}_{t}.npz") for t in "ab")
+        res[f"simulate_{mode}_identical"] = all(np.array_equal(a[k], b[k]) for k in a.files)
+    except Exception as e:
+        res[f"simulate_{mode}_identical"] = f"not compared: {e!r}"
+    try:
+        fa, fb = (json.load(open(f"{d}/{mode}_{t}/folds.json")) for t in "ab")
+        la, lb = (np.array([x["loss"] for x in f["training"]["ssop"]]) for f in (fa, fb))
+        if la.shape != lb.shape:
+            raise ValueError(f"loss curves of shapes {la.shape} and {lb.shape}")
+        res[f"eval_iqe_{mode}_identical"] = fa["folds"] == fb["folds"] and np.array_equal(la, lb)
+        res[f"eval_iqe_{mode}_max_loss_diff"] = float(np.max(np.abs(la - lb)))
+    except Exception as e:
+        res[f"eval_iqe_{mode}_identical"] = f"not compared: {e!r}"
 json.dump(res, open(f"{d}/determinism.json", "w"), indent=1)
 print(res)
 PY

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The device job left after session 12 (issues 15 and 11), parts of experiments/gpu_parts.sh, all on
-# one GPU at once (no preallocation), ≈ 15 min wall on an H100:
+# one GPU at once (no preallocation), ≈ 20–28 min wall on an H100 (parts 1–2 ≈ 15–20, then 3):
 #   1. the paper study with Table I's classifier recipe (B: ≤ 60 epochs, the validation loss with
 #      patience 12, BatchNorm statistics recomputed; session 12's study predates it and its
 #      classifier never output grade 5, so its q_c cells were void), then on its cached stages the
@@ -17,7 +17,8 @@ set -u
 source "$(dirname "$0")/gpu_parts.sh" "${1:?output dir}"
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 ( part_b && part_e && part_f ) & b=$!
-( C3_CONFIGS=bilinear C3_DIR=C5 part_c3; part_c4 ) & c=$!
+# --bilinear-scale 8 spelt out: a stale install without the option fails instead of training s = 1
+( C3_CONFIGS=bilinear C3_DIR=C5 IQE_MODEL_ARGS="--bilinear-scale 8" part_c3; part_c4 ) & c=$!
 wait $b; wait $c
 ( unset XLA_PYTHON_CLIENT_PREALLOCATE; part_a3 750 )  # last, alone, as part_a2 ran: 4 500 runs
 part_g   # is a seeded GPU run bit-reproducible, with and without --deterministic? ≈ 3 min

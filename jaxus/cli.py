@@ -35,7 +35,11 @@ def _set_deterministic(args) -> None:
     if getattr(args, "deterministic", False):
         from jax._src import xla_bridge  # no public "has the backend started?"
 
-        if getattr(xla_bridge, "backends_are_initialized", lambda: False)():
+        started = getattr(xla_bridge, "backends_are_initialized", None)
+        if started is None:
+            print("jaxus: --deterministic: this JAX cannot tell whether its backend has started; "
+                  "if it has, the flag has no effect", file=sys.stderr)
+        elif started():
             raise SystemExit("jaxus: --deterministic must be set before JAX starts its backend")
         flags = os.environ.get("XLA_FLAGS", "")
         if DETERMINISTIC_FLAG not in flags:

@@ -230,6 +230,13 @@ def test_deterministic_flag_reaches_xla_before_the_backend_starts():
     assert r.returncode == 0, r.stderr[-2000:]
     total, flags = r.stdout.split("\n")[:2]
     assert float(total) == 6.0 and flags.split() == [cli.DETERMINISTIC_FLAG]
+    # the control: the same path with a flag XLA does not know aborts the first computation, so
+    # XLA does read what _set_deterministic wrote after `import jax`
+    bad = code.replace("cli._set_deterministic(a);",
+                       "cli.DETERMINISTIC_FLAG = '--xla_no_such_flag=true'; cli._set_deterministic(a);")
+    r = subprocess.run([sys.executable, "-c", bad], capture_output=True, text=True, env=env,
+                       timeout=120)
+    assert r.returncode != 0 and "xla_no_such_flag" in r.stderr, (r.returncode, r.stderr[-2000:])
     jnp.zeros(1).block_until_ready()  # this process's backend is up
     with pytest.raises(SystemExit, match="before JAX starts"):
         cli._set_deterministic(argparse.Namespace(deterministic=True))

@@ -344,10 +344,10 @@ def test_cross_validation_cut_short_resumes_to_the_uninterrupted_numbers(ds, tmp
     # the same overrides, but results of code whose defaults built another model (here: RN50+BP's
     # feature gain of before session 13) or of code that did not record the full settings
     eff = saved["res"]["config"]["effective"]["ssop"]
-    assert "ClassifierConfig(" in eff["model"] and "TrainConfig(" in eff["train"]
+    assert eff["model"]["pooling"] == "ssop" and eff["model"]["bilinear_scale"] == 8.0
+    assert eff["train"]["epochs"] == 1 and eff["train"]["loss"] == "ce"
     older = json.loads(json.dumps(saved["res"]))
-    older["config"]["effective"]["ssop"]["model"] = eff["model"].replace("bn_momentum=0.9",
-                                                                         "bn_momentum=0.99")
+    older["config"]["effective"]["ssop"]["model"]["bn_momentum"] = 0.99
     with pytest.raises(cv.ResumeMismatch, match="effective"):
         cv.run_cv(a, resume=older, **kw)
     del older["config"]["effective"]
@@ -414,3 +414,12 @@ def test_cli_bad_input_prints_one_line_and_exits_2(ds, tmp_path, capsys):
                  "--epochs", "2", "--batch-size", "20", "--lr", "0.5", "--no-progress"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "checkpoint was written by another run" in err[0] and "lr" in err[0]
+    # RN50+BP's feature norm given where no RN50+BP is trained: refused, not silently ignored
+    assert main(["train-iqe", "--data", str(ds), "--kind", "unet", "--out", str(out),
+                 "--bilinear-scale", "8", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--bilinear-scale" in err[0] and "classifier-bilinear" in err[0]
+    assert main(["eval-iqe", "--data", str(ds), "--configs", "ssop", "--out", str(tmp_path / "cv"),
+                 "--bilinear-scale", "8", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--bilinear-scale" in err[0] and "'bilinear'" in err[0]

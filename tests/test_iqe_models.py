@@ -115,7 +115,7 @@ def test_bilinear_scale_default_validation_and_legacy_load(tiny, tmp_path):
     from jaxus.iqe_flax import ClassifierConfig
 
     assert ClassifierConfig().bilinear_scale == 8.0
-    for bad in (0.0, -1.0, float("nan"), float("inf")):
+    for bad in (0.0, -1.0, float("nan"), float("inf"), "x", None):
         with pytest.raises(ValueError, match="bilinear_scale"):
             ClassifierConfig(pooling="bilinear", bilinear_scale=bad)
     # an estimator saved before the field existed was trained with s = 1: it must load with 1

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import zlib
 
 import jax
@@ -568,4 +569,4 @@ def test_methods_table_bootstrap_and_winner(tmp_path):
                           ["P0", "P1"], n_init)
     assert -0.01 < s0["cells"][0]["hqr_samples_ci95"][0] < 0
     for md in (report.methods_table(s0), report._table(s0)):
-        assert "0.0 [0.0, 0.0]" in md and "-0.0" not in md, md
+        assert "0.0 [0.0, 0.0]" in md and not re.search(r"-0\.0(?!\d)", md), md

@@ -142,6 +142,9 @@ def _train(args) -> int:
                        masks=True if args.kind == "unet" else False)
     if args.split == "train" and np.any(arrays.split == "train"):
         arrays = arrays.subset(np.flatnonzero(arrays.split == "train"))
+    if args.bilinear_scale is not None and args.kind != "classifier-bilinear":
+        raise ValueError(f"--bilinear-scale is RN50+BP's feature norm: it needs --kind "
+                         f"classifier-bilinear, not {args.kind}")
     over = _overrides(args, args.kind)
     if args.kind == "unet":
         over["area_ref"] = train.reference_area(arrays.masks)
@@ -174,6 +177,10 @@ def _eval(args) -> int:
     unknown = set(configs) - set(cv.CV_CONFIGS)
     if unknown:
         print(f"unknown --configs {sorted(unknown)}; use {list(cv.CV_CONFIGS)}", file=sys.stderr)
+        return 2
+    if args.bilinear_scale is not None and "bilinear" not in configs:
+        print("eval-iqe: --bilinear-scale is RN50+BP's feature norm: it needs 'bilinear' in "
+              f"--configs (got {','.join(configs)})", file=sys.stderr)
         return 2
     need_masks = any(cv.CV_CONFIGS[c][0] == "unet" for c in configs)
     t0 = time.perf_counter()

@@ -182,7 +182,7 @@ def run_cv(arrays, folds: int = 10, configs=tuple(CV_CONFIGS), model_overrides=N
     # the settings every model is actually built and trained with, defaults included, so that a
     # resume by code with other defaults is refused (the overrides above are only what was asked)
     res["config"]["effective"] = {
-        n: {"model": repr(c), "train": repr(t)}
+        n: {"model": _jsonable(dataclasses.asdict(c)), "train": _jsonable(dataclasses.asdict(t))}
         for n in configs for _, c, t in [_model_and_train_config(n, model_overrides,
                                                                   train_overrides, seed)]}
     start = 0

@@ -69,7 +69,11 @@ class ClassifierConfig:
             object.__setattr__(self, "input", InputConfig(**self.input))
         if self.pooling not in ("ssop", "bilinear", "gap"):
             raise ValueError(f"pooling must be ssop|bilinear|gap, got {self.pooling!r}")
-        object.__setattr__(self, "bilinear_scale", float(self.bilinear_scale))
+        try:
+            object.__setattr__(self, "bilinear_scale", float(self.bilinear_scale))
+        except (TypeError, ValueError):
+            raise ValueError(f"bilinear_scale must be a number > 0, got {self.bilinear_scale!r}") \
+                from None
         if not (math.isfinite(self.bilinear_scale) and self.bilinear_scale > 0):
             raise ValueError(f"bilinear_scale must be finite and > 0, got {self.bilinear_scale!r}")
 

@@ -215,7 +215,7 @@ def more_or_fewer(pct: float | None) -> str:
     """"12.3% more" / "4.5% fewer" / "n/a% more" for a signed percentage."""
     if pct is None:
         return "n/a% more"
-    return f"{pct:.1f}% more" if pct >= 0 else f"{-pct:.1f}% fewer"
+    return f"{_num(pct, 1)}% more" if round(pct, 1) >= 0 else f"{_num(-pct, 1)}% fewer"
 
 
 def _headline(summary: dict) -> str:
@@ -228,7 +228,7 @@ def _headline(summary: dict) -> str:
                 f"RBF ({e['hqr_samples_dk_mean']:.1f} vs {e['hqr_samples_rbf_mean']:.1f} per run)"
         if "pct_more_hqr_ci95" in e:
             lo, hi = e["pct_more_hqr_ci95"]
-            s += f", 95% CI [{lo:.1f}, {hi:.1f}]%"
+            s += f", 95% CI [{_num(lo, 1)}, {_num(hi, 1)}]%"
         paper = {"qc": "61.76%", "qs": "56.68%"}.get(fb, "–")
         lines.append(s + f" (paper: {paper})")
     for c in summary["cells"]:
