@@ -180,6 +180,29 @@ def test_host_driven_parts_equal_the_one_scan_program(loop):
     jax.tree.map(np.testing.assert_array_equal, tr, loop["trace"])
 
 
+def test_scores_in_blocks_equal_one_batch_and_each_image_alone(loop):
+    """score_batch: the estimators score the P·R images of a row in blocks (3 × 4 + 3 here);
+    each image's q must be what one batch gives and what scoring it alone (the objective) gives."""
+    from jaxus.study.loop import make_evaluate
+
+    mc, ms = loop["models"]
+    poses = space.from_unit(jax.random.uniform(jax.random.PRNGKey(8), (2, 3, 5, 6)), BOC.box)
+    poses = poses.at[..., 2].set(jnp.linspace(3.0, 15.0, 5))  # forces both sides of the gate
+    fns = {b: jax.jit(make_evaluate(SC, mc, ms, True, fake_scan, score_batch=b),
+                      compiler_options=FAST) for b in (0, 4)}
+    q0, qb = (np.asarray(fns[b](poses, loop["phantoms"], loop["variables"])[0]) for b in (0, 4))
+    np.testing.assert_allclose(qb, q0, rtol=0, atol=1e-6)
+    one = jax.jit(loop["objective"], static_argnums=1, compiler_options=FAST)
+    for f, fb in enumerate(("qc", "qs")):
+        for p, r in ((0, 0), (1, 3), (2, 4)):
+            ph = jax.tree.map(lambda a, p=p: a[p], loop["phantoms"])
+            alone = float(one(ph, fb, loop["variables"], poses[f, p, r]))
+            assert qb[f, p, r] == pytest.approx(alone, abs=1e-5), (fb, p, r)
+    assert len(np.unique(qb.round(4))) > 4  # not a constant the test could not tell apart
+    with pytest.raises(ValueError, match="score_batch"):
+        make_evaluate(SC, mc, ms, score_batch=-1)
+
+
 def test_feedback_rows_must_match_the_keys(loop):
     mc, ms = loop["models"]
     study = make_closed_loop(SC, BOC, "rbf", mc, ms, scan_fn=fake_scan, feedbacks=("qs",))

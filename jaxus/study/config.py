@@ -43,6 +43,10 @@ class StudyConfig:
       runs: BO runs per cell (paper: 5).
       n_steps, n_init, n_candidates, n_starts, ascent_steps, xi: ``BOConfig`` (paper: 50 steps,
         ξ = 0.1; the BoTorch-like methods use log-EI without margin whatever ``xi`` is).
+      score_batch: the estimators score at most this many images at once in the BO loop
+        (``jaxus.study.loop.make_evaluate``; 0: all of a feedback's runs in one batch). A memory
+        and compile-size setting for large ``runs``: the scores are the same up to float
+        round-off, so it is not part of any stage's cache key.
       gt_chunk: unused since session 8 (the ground truth comes out of each method's loop program);
         kept so that configs that set it still load.
     """
@@ -81,6 +85,7 @@ class StudyConfig:
     n_starts: int = 8
     ascent_steps: int = 30
     xi: float = 0.1
+    score_batch: int = 0
     gt_chunk: int = 256
 
     def __post_init__(self):
@@ -111,6 +116,9 @@ class StudyConfig:
         if self.settle not in SETTLE_METHODS or self.settle_iterations < 1:
             raise ValueError(f"settle must be one of {SETTLE_METHODS} (got {self.settle!r}) and "
                              f"settle_iterations >= 1 (got {self.settle_iterations})")
+        if self.score_batch < 0:
+            raise ValueError(f"score_batch must be >= 0 (0: all images in one batch), got "
+                             f"{self.score_batch}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
 

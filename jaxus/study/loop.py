@@ -153,11 +153,25 @@ def _check_feedbacks(feedbacks: tuple[str, ...]) -> None:
 
 def make_evaluate(scan_config: ScanConfig, qc_model, qs_model, expectation: bool = False,
                   scan_fn=scan, feedbacks: tuple[str, ...] = FEEDBACKS[:2],
-                  with_ground_truth: bool = False, dtype="float32"):
+                  with_ground_truth: bool = False, dtype="float32", score_batch: int = 0):
     """:attr:`LoopParts.evaluate`: ``(poses (F, P, R, d), phantoms (P,), variables) -> (q (F, P,
-    R), truth)``, q in ``dtype`` (the BO's). Arguments as in :func:`make_closed_loop`."""
+    R), truth)``, q in ``dtype`` (the BO's). Arguments as in :func:`make_closed_loop`.
+
+    ``score_batch``: the estimators score at most this many images at once (``lax.map`` over
+    blocks of that many, the rest in one smaller block), so their activation memory and the
+    shapes XLA compiles them for no longer grow with the runs; 0 (default): each feedback's
+    P·R images in one batch. The scores are the same either way (each image is scored on its
+    own; eval-mode BatchNorm), up to float round-off."""
     _check_feedbacks(feedbacks)
+    if score_batch < 0:
+        raise ValueError(f"score_batch must be >= 0 (0: one batch), got {score_batch}")
     dtype = jnp.dtype(dtype)
+
+    def batched(score):
+        if score_batch == 0:
+            return jax.vmap(score)
+        return lambda images: jax.lax.map(score, images, batch_size=score_batch)
+
     # (P,) phantoms × (P, F·R) poses: two vmap levels, not three (each level re-batches the
     # whole simulator, the biggest traced function); the phantom-only work stays per phantom
     scan_cells = jax.vmap(jax.vmap(scan_fn, in_axes=(None, 0, None)), in_axes=(0, 0, None))
@@ -168,7 +182,7 @@ def make_evaluate(scan_config: ScanConfig, qc_model, qs_model, expectation: bool
             raise ValueError(f"poses need a leading axis of {len(feedbacks)} (one row per "
                              f"feedback {feedbacks}); got {poses.shape}")
         scores = [None if fb == "gt" else
-                  jax.vmap(_score(fb, qc_model, qs_model, variables, expectation))
+                  batched(_score(fb, qc_model, qs_model, variables, expectation))
                   for fb in feedbacks]
         by_phantom = jnp.moveaxis(poses, 1, 0).reshape(P, F * R, -1)
         s = scan_cells(phantoms, by_phantom, scan_config)
@@ -198,7 +212,7 @@ def _stacked(steps):
 def make_loop_parts(scan_config: ScanConfig, bo_config: bo.BOConfig, method: str, qc_model,
                     qs_model, expectation: bool = False, scan_fn=scan,
                     feedbacks: tuple[str, ...] = FEEDBACKS[:2],
-                    with_ground_truth: bool = False) -> LoopParts:
+                    with_ground_truth: bool = False, score_batch: int = 0) -> LoopParts:
     """The :class:`LoopParts` of one method (arguments as in :func:`make_closed_loop`).
 
     :func:`make_closed_loop` scans them in one program; :func:`run_parts` calls them from a host
@@ -244,7 +258,7 @@ def make_loop_parts(scan_config: ScanConfig, bo_config: bo.BOConfig, method: str
         return trace if truths is None else (trace, jax.tree.map(_steps_last, _stacked(truths)))
 
     evaluate = make_evaluate(scan_config, qc_model, qs_model, expectation, scan_fn, feedbacks,
-                             with_ground_truth, dtype)
+                             with_ground_truth, dtype, score_batch)
     return LoopParts(init, acquire, evaluate, update, finish)
 
 
@@ -283,12 +297,15 @@ def run_parts(parts: LoopParts, n_total: int, keys, phantoms, variables, dk_para
 
 def make_closed_loop(scan_config: ScanConfig, bo_config: bo.BOConfig, method: str, qc_model,
                      qs_model, expectation: bool = False, scan_fn=scan,
-                     feedbacks: tuple[str, ...] = FEEDBACKS[:2], with_ground_truth: bool = False):
+                     feedbacks: tuple[str, ...] = FEEDBACKS[:2], with_ground_truth: bool = False,
+                     score_batch: int = 0):
     """The study program for one method (see the module docstring for shapes); not yet jitted.
 
     ``bo_config``: the budget and maximiser sizes; ``bo.method_config(method, bo_config)`` adds
     the method's own settings. ``feedbacks``: the F rows, in order (static: row f is scored by
     its own estimator). ``scan_fn``: see :func:`make_objective`.
+
+    ``score_batch``: the estimators' largest batch (:func:`make_evaluate`; 0: all images).
 
     ``with_ground_truth``: the program returns ``(trace, (quality, grade))`` with the simulator's
     label of every evaluated image, ``(F, P, R, n_init + n_steps)`` in the trace's pose order —
@@ -300,7 +317,7 @@ def make_closed_loop(scan_config: ScanConfig, bo_config: bo.BOConfig, method: st
     the same parts from a host loop.
     """
     parts = make_loop_parts(scan_config, bo_config, method, qc_model, qs_model, expectation,
-                            scan_fn, feedbacks, with_ground_truth)
+                            scan_fn, feedbacks, with_ground_truth, score_batch)
     n_init = bo_config.n_init
 
     def study(keys, phantoms, variables, dk_params):

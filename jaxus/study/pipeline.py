@@ -416,7 +416,8 @@ def _lower_evaluate(config: StudyConfig, models, mesh, placed, cache_key: str = 
     poses = jax.ShapeDtypeStruct((F, P, R, bc.box.dim), jnp.dtype(bc.dtype),
                                  sharding=sharding.run_sharding(mesh, 2))
     fn = make_evaluate(scan_config(config), mc, ms, config.qc_expectation, scan_fn,
-                       feedbacks=config.feedbacks, with_ground_truth=True, dtype=bc.dtype)
+                       feedbacks=config.feedbacks, with_ground_truth=True, dtype=bc.dtype,
+                       score_batch=config.score_batch)
     t0 = time.perf_counter()
     lowered, how, out = _lower_part(fn, (poses, phantoms, variables), RUN_AXES.evaluate, mesh,
                                     f"study-eval:{cache_key}" if cache_key else "")
@@ -578,6 +579,8 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=
     # the evaluate program's exported-program key: the BO stage's settings without the methods
     # (the hash of a method directory with "method" = "evaluate")
     evaluate_key = method_dir(config, d.parent, inputs, EVALUATE, n_devices(devices)).name
+    if config.score_batch:  # not in the stage's hash (the scores do not depend on it), but the
+        evaluate_key += f":score_batch={config.score_batch}"  # program does
     todo = [m for m in config.methods if not (dirs[m] / "DONE").is_file()]
     dev_kw = {} if devices is None else {"devices": devices}
 
