@@ -261,6 +261,11 @@ def test_stage_hashes_follow_dependencies():
     e = pipeline.stage_dirs(study_config.preset("quick"), 4)
     assert [e[s][0] == a[s][0] for s in pipeline.STAGES] == [True] * 4 + [False] * 2
     assert pipeline.stage_dirs(study_config.preset("quick"), 1) == a
+    # the estimators' blocks (score_batch): likewise the BO stage and its report only
+    g = pipeline.stage_dirs(study_config.preset("quick", score_batch=64))
+    assert [g[s][0] == a[s][0] for s in pipeline.STAGES] == [True] * 4 + [False] * 2
+    with pytest.raises(ValueError, match="score_batch"):
+        study_config.preset("quick", score_batch=-1)
 
 
 def test_overrides_parse_validate_and_rehash():

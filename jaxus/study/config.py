@@ -46,7 +46,8 @@ class StudyConfig:
       score_batch: the estimators score at most this many images at once in the BO loop
         (``jaxus.study.loop.make_evaluate``; 0: all of a feedback's runs in one batch). A memory
         and compile-size setting for large ``runs``: the scores are the same up to float
-        round-off, so it is not part of any stage's cache key.
+        round-off, which BO amplifies, so a nonzero value joins the BO stage's hash (as a device
+        count above 1 does).
       gt_chunk: unused since session 8 (the ground truth comes out of each method's loop program);
         kept so that configs that set it still load.
     """

@@ -67,13 +67,16 @@ def stage_dirs(config: StudyConfig, n_dev: int = 1) -> dict[str, tuple[str, dict
 
     ``n_dev``: the devices the BO runs are sharded over. Sharded runs agree with one device's only
     to float32 rounding (which BO amplifies), so with more than one device the count joins the
-    BO stage's hash: a study never reuses runs computed on another number of devices."""
+    BO stage's hash: a study never reuses runs computed on another number of devices. The same
+    holds for a nonzero ``score_batch`` (the estimators' blocks; 0 keeps the hashes of before)."""
     full = config.to_dict()
     out: dict[str, tuple[str, dict]] = {}
     for s in STAGES:
         d = {k: full[k] for k in STAGE_FIELDS[s]}
         if s == "bo" and n_dev > 1:
             d["devices"] = n_dev
+        if s == "bo" and config.score_batch:  # the same scores only to float32 rounding
+            d["score_batch"] = config.score_batch
         d["upstream"] = {u: out[u][0] for u in UPSTREAM[s]}
         if s == "dataset":  # a new simulated world invalidates every stage (all are downstream)
             from jaxus.phantom import SIMULATOR_VERSION
@@ -335,6 +338,8 @@ def method_dir(config: StudyConfig, out: Path, inputs: dict, method: str, n_dev:
     d = {k: full[k] for k in STAGE_FIELDS["bo"] if k != "methods"}
     if n_dev > 1:
         d["devices"] = n_dev
+    if config.score_batch:
+        d["score_batch"] = config.score_batch
     d["upstream"] = {u: Path(inputs[u]).name for u in UPSTREAM["bo"]}
     d["method"] = method
     return Path(out) / METHOD_CACHE / f"{method}-{config_hash(d)}"
@@ -579,8 +584,6 @@ def stage_bo(config: StudyConfig, d: Path, inputs: dict, log: Callable, devices=
     # the evaluate program's exported-program key: the BO stage's settings without the methods
     # (the hash of a method directory with "method" = "evaluate")
     evaluate_key = method_dir(config, d.parent, inputs, EVALUATE, n_devices(devices)).name
-    if config.score_batch:  # not in the stage's hash (the scores do not depend on it), but the
-        evaluate_key += f":score_batch={config.score_batch}"  # program does
     todo = [m for m in config.methods if not (dirs[m] / "DONE").is_file()]
     dev_kw = {} if devices is None else {"devices": devices}
 
