@@ -45,12 +45,14 @@ IN_AXES = (2, None, None, None)  # keys (F, P, R, 2) split on R; the rest replic
 
 
 def build(preset: str, runs: int, kernel: str, steps: int = 50, settle: str = "equilibrium",
-          dtype: str | None = None, seed: int = 0, simulator: str = "mjx", score_batch: int = 0):
+          dtype: str | None = None, seed: int = 0, simulator: str = "mjx", score_batch: int = 0,
+          scan_batch: int = 0):
     """The closed-loop study program (not jitted) and its arguments for 2 feedbacks × 3 phantoms
     × ``runs`` runs, randomly initialised estimators and φ_D: ``(study, (keys, phantoms,
     variables, dk_params), info)``. ``simulator="analytic"``: the tests' analytic stand-in for
     MJX (tests/helpers.fake_scan; a cheap compile for CPU checks of the plumbing)."""
-    cfg = study_config.preset(preset, n_steps=steps, settle=settle, score_batch=score_batch)
+    cfg = study_config.preset(preset, n_steps=steps, settle=settle, score_batch=score_batch,
+                              scan_batch=scan_batch)
     models = {}
     for name, kind in (("qc", "classifier-ssop"), ("qs", "unet")):
         over = pipeline._iqe_overrides(cfg, kind)
@@ -71,9 +73,9 @@ def build(preset: str, runs: int, kernel: str, steps: int = 50, settle: str = "e
 
         extra["scan_fn"] = fake_scan
     study = make_closed_loop(pipeline.scan_config(cfg), pipeline.bo_config(cfg), kernel, mc, ms,
-                             score_batch=score_batch, **extra)
+                             score_batch=score_batch, scan_batch=scan_batch, **extra)
     info = {"preset": preset, "kernel": kernel, "settle": settle, "iqe_dtype": mc.config.dtype,
-            "score_batch": score_batch,
+            "score_batch": score_batch, "scan_batch": scan_batch,
             "image_size": cfg.image_size, "cells": "2 feedbacks x 3 phantoms x runs",
             "simulator": simulator, "_ctx": (cfg, mc, ms, extra)}  # _ctx: for --parts, not JSON
     return study, (keys, phantoms, variables, dk_params), info
@@ -98,7 +100,8 @@ def bench_parts(args, ctx, study_args, cache_dir):
     key = ""
     if cache_dir is not None and not args.no_exported:
         key = (f"bench-parts:{args.preset}:{args.kernel}:{args.steps}:{args.settle}:"
-               f"{mc.config.dtype}" + (f":score_batch={args.score_batch}" if args.score_batch else ""))
+               f"{mc.config.dtype}" + (f":score_batch={args.score_batch}" if args.score_batch else "")
+               + (f":scan_batch={args.scan_batch}" if args.scan_batch else ""))
     shared = {}
 
     def lower(name):
@@ -167,6 +170,9 @@ def main(argv=None):
     ap.add_argument("--score-batch", type=int, default=0,
                     help="the estimators score at most this many images at once (0: all runs' "
                          "images in one batch; StudyConfig.score_batch)")
+    ap.add_argument("--scan-batch", type=int, default=0,
+                    help="the simulator settles and images at most this many poses per phantom "
+                         "at once (0: all; StudyConfig.scan_batch)")
     ap.add_argument("--simulator", choices=["mjx", "analytic"], default="mjx",
                     help="analytic: the tests' stand-in for MJX (plumbing checks on a CPU)")
     ap.add_argument("--no-exported", action="store_true",
@@ -195,7 +201,7 @@ def main(argv=None):
     cache_dir = setup_cache(args)
     study, study_args, info = build(args.preset, args.runs, args.kernel, args.steps, args.settle,
                                     args.dtype, simulator=args.simulator,
-                                    score_batch=args.score_batch)
+                                    score_batch=args.score_batch, scan_batch=args.scan_batch)
     ctx = info.pop("_ctx")
     keys, phantoms, variables, dk_params = study_args
     if args.parts:
@@ -220,7 +226,8 @@ def main(argv=None):
 
         key = (f"bench-closed-loop:{args.preset}:{args.kernel}:{args.steps}:{args.settle}:"
                f"{info['iqe_dtype']}:{args.simulator}:{args.devices}"
-               + (f":score_batch={args.score_batch}" if args.score_batch else ""))
+               + (f":score_batch={args.score_batch}" if args.score_batch else "")
+               + (f":scan_batch={args.scan_batch}" if args.scan_batch else ""))
         t_exp = time.perf_counter()
         study, how = compile_cache.exported(study, (keys, phantoms, variables, dk_params), key)
         t_exp = time.perf_counter() - t_exp
@@ -250,6 +257,7 @@ def _finish(args, info, keys, ct, times, tr, cache_dir, **fields):
     res = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "kernel": args.kernel,
            "preset": args.preset, "runs": F * P * args.runs, "steps": args.steps, **fields,
            "dtype": info["iqe_dtype"], "settle": args.settle, "score_batch": args.score_batch,
+           "scan_batch": args.scan_batch,
            "compile_s": ct["total_s"], "compile": ct, "cache_dir": cache_dir, "run_s": times,
            "finite": None if tr is None else bool(jnp.all(jnp.isfinite(tr.qualities))),
            "peak_bytes": (jax.devices()[0].memory_stats() or {}).get("peak_bytes_in_use")}

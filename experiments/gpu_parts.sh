@@ -6,7 +6,8 @@
 #                      cold compile apart from the run, with the quality reached (issue 12)
 #   part_a2            the paper-size closed loop at 10 002 runs with its peak device memory, else
 #                      3 000, else 2 004 (issue 12)
-#   part_a3 [R] [B]    part_a2 at 6 x R runs (default 10 002) with --score-batch B (default 1024)
+#   part_a3 [R] [B]    part_a2 at 6 x R runs (default 10 002), estimators and simulator in blocks
+#                      of B (--score-batch B --scan-batch B, default 256)
 #   part_g             determinism: simulate 300 images and a 2-fold, 3-epoch eval-iqe twice each,
 #                      with and without XLA's deterministic GPU ops (`--deterministic`)
 #   part_b             the paper study, --preset paper --runs 100 (issue 15)
@@ -60,13 +61,13 @@ part_a2() {
   done
 }
 
-part_a3() {  # [RUNS_PER_CELL=1667] [SCORE_BATCH=1024]: part_a2 with the estimators scoring at most
-  # SCORE_BATCH images at once (--score-batch; session 12's 10 002 runs, one batch, did not compile)
-  local r=${1:-1667} sb=${2:-1024}
+part_a3() {  # [RUNS_PER_CELL=1667] [BLOCK=256]: part_a2 with the estimators and the simulator in
+  # blocks of BLOCK (--score-batch, --scan-batch; session 12's 10 002 runs in one batch did not compile)
+  local r=${1:-1667} sb=${2:-256}
   timeout 420 python $E/bench_closed_loop.py --runs "$r" --kernel deep --repeats 1 --no-compile-cache \
-    --score-batch "$sb" --out "$out/A/closed_loop_$((6 * r))_sb$sb.json" 2>&1 | quiet | tail -30 \
-    > "$out/A/closed_loop_$((6 * r))_sb$sb.log"
-  stamp "A3 runs=$((6 * r)) score_batch=$sb rc=${PIPESTATUS[0]}"
+    --score-batch "$sb" --scan-batch "$sb" --out "$out/A/closed_loop_$((6 * r))_blocks$sb.json" 2>&1 \
+    | quiet | tail -30 > "$out/A/closed_loop_$((6 * r))_blocks$sb.log"
+  stamp "A3 runs=$((6 * r)) blocks=$sb rc=${PIPESTATUS[0]}"
 }
 
 part_g() {  # is a seeded run bit-reproducible on the GPU, with and without --deterministic?

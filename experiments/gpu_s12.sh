@@ -9,9 +9,9 @@
 #      bilinear_scale since session 13; C5, part_c3 with C3_CONFIGS=bilinear; session 12's BP, at
 #      norm 1, still underfit at 60 epochs), then
 #      Table II's U-Nets with a longer schedule (C4);
-#   3. alone, last: the paper-size closed loop at 10 002 runs with the estimators scoring 1024
-#      images at a time (A3, --score-batch 1024; session 12 ran 3 000 in 48.5 GB and 10 002 in one
-#      batch did not compile), ≤ 7 min; then G: the same seed twice, with and without
+#   3. alone, last: the paper-size closed loop at 10 002 runs with the estimators and the
+#      simulator in blocks of 256 (A3, --score-batch 256 --scan-batch 256; session 12 ran 3 000 in
+#      48.5 GB and 10 002 in one batch did not compile), ≤ 7 min; then G: the same seed twice, with and without
 #      --deterministic (XLA's deterministic GPU ops), for the simulator and IQE training, ≈ 3 min.
 # Usage: bash experiments/device_job.sh start 'bash experiments/gpu_s12.sh /tmp/job/out' wait 530
 set -u
@@ -21,6 +21,6 @@ export XLA_PYTHON_CLIENT_PREALLOCATE=false
 # --bilinear-scale 8 spelt out: a stale install without the option fails instead of training s = 1
 ( C3_CONFIGS=bilinear C3_DIR=C5 IQE_MODEL_ARGS="--bilinear-scale 8" part_c3; part_c4 ) & c=$!
 wait $b; wait $c
-( unset XLA_PYTHON_CLIENT_PREALLOCATE; part_a3 1667 1024 )  # last, alone, as part_a2 ran
+( unset XLA_PYTHON_CLIENT_PREALLOCATE; part_a3 1667 256 )  # last, alone, as part_a2 ran
 part_g   # is a seeded GPU run bit-reproducible, with and without --deterministic? ≈ 3 min
 stamp "all done"

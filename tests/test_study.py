@@ -188,10 +188,13 @@ def test_scores_in_blocks_equal_one_batch_and_each_image_alone(loop):
     mc, ms = loop["models"]
     poses = space.from_unit(jax.random.uniform(jax.random.PRNGKey(8), (2, 3, 5, 6)), BOC.box)
     poses = poses.at[..., 2].set(jnp.linspace(3.0, 15.0, 5))  # forces both sides of the gate
-    fns = {b: jax.jit(make_evaluate(SC, mc, ms, True, fake_scan, score_batch=b),
-                      compiler_options=FAST) for b in (0, 4)}
-    q0, qb = (np.asarray(fns[b](poses, loop["phantoms"], loop["variables"])[0]) for b in (0, 4))
+    fns = {b: jax.jit(make_evaluate(SC, mc, ms, True, fake_scan, score_batch=b, scan_batch=b,
+                                    with_ground_truth=True), compiler_options=FAST)
+           for b in (0, 4)}
+    (q0, t0), (qb, tb) = (fns[b](poses, loop["phantoms"], loop["variables"]) for b in (0, 4))
+    q0, qb = np.asarray(q0), np.asarray(qb)
     np.testing.assert_allclose(qb, q0, rtol=0, atol=1e-6)
+    jax.tree.map(np.testing.assert_array_equal, tb, t0)  # the simulator's labels, in blocks of 4
     one = jax.jit(loop["objective"], static_argnums=1, compiler_options=FAST)
     for f, fb in enumerate(("qc", "qs")):
         for p, r in ((0, 0), (1, 3), (2, 4)):
@@ -199,8 +202,9 @@ def test_scores_in_blocks_equal_one_batch_and_each_image_alone(loop):
             alone = float(one(ph, fb, loop["variables"], poses[f, p, r]))
             assert qb[f, p, r] == pytest.approx(alone, abs=1e-5), (fb, p, r)
     assert len(np.unique(qb.round(4))) > 4  # not a constant the test could not tell apart
-    with pytest.raises(ValueError, match="score_batch"):
-        make_evaluate(SC, mc, ms, score_batch=-1)
+    for name in ("score_batch", "scan_batch"):
+        with pytest.raises(ValueError, match=name):
+            make_evaluate(SC, mc, ms, **{name: -1})
 
 
 def test_feedback_rows_must_match_the_keys(loop):
@@ -262,10 +266,13 @@ def test_stage_hashes_follow_dependencies():
     assert [e[s][0] == a[s][0] for s in pipeline.STAGES] == [True] * 4 + [False] * 2
     assert pipeline.stage_dirs(study_config.preset("quick"), 1) == a
     # the estimators' blocks (score_batch): likewise the BO stage and its report only
-    g = pipeline.stage_dirs(study_config.preset("quick", score_batch=64))
-    assert [g[s][0] == a[s][0] for s in pipeline.STAGES] == [True] * 4 + [False] * 2
-    with pytest.raises(ValueError, match="score_batch"):
-        study_config.preset("quick", score_batch=-1)
+    for name in ("score_batch", "scan_batch"):
+        g = pipeline.stage_dirs(study_config.preset("quick", **{name: 64}))
+        assert [g[s][0] == a[s][0] for s in pipeline.STAGES] == [True] * 4 + [False] * 2
+        with pytest.raises(ValueError, match=name):
+            study_config.preset("quick", **{name: -1})
+    assert (pipeline.stage_dirs(study_config.preset("quick", score_batch=64))["bo"]
+            != pipeline.stage_dirs(study_config.preset("quick", scan_batch=64))["bo"])
 
 
 def test_overrides_parse_validate_and_rehash():

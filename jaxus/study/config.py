@@ -48,6 +48,8 @@ class StudyConfig:
         and compile-size setting for large ``runs``: the scores are the same up to float
         round-off, which BO amplifies, so a nonzero value joins the BO stage's hash (as a device
         count above 1 does).
+      scan_batch: likewise for the simulator in the BO loop: at most this many poses per phantom
+        settled and imaged at once (0: all of them).
       gt_chunk: unused since session 8 (the ground truth comes out of each method's loop program);
         kept so that configs that set it still load.
     """
@@ -87,6 +89,7 @@ class StudyConfig:
     ascent_steps: int = 30
     xi: float = 0.1
     score_batch: int = 0
+    scan_batch: int = 0
     gt_chunk: int = 256
 
     def __post_init__(self):
@@ -117,9 +120,10 @@ class StudyConfig:
         if self.settle not in SETTLE_METHODS or self.settle_iterations < 1:
             raise ValueError(f"settle must be one of {SETTLE_METHODS} (got {self.settle!r}) and "
                              f"settle_iterations >= 1 (got {self.settle_iterations})")
-        if self.score_batch < 0:
-            raise ValueError(f"score_batch must be >= 0 (0: all images in one batch), got "
-                             f"{self.score_batch}")
+        for name in ("score_batch", "scan_batch"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0 (0: all in one batch), got "
+                                 f"{getattr(self, name)}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
 

@@ -153,7 +153,8 @@ def _check_feedbacks(feedbacks: tuple[str, ...]) -> None:
 
 def make_evaluate(scan_config: ScanConfig, qc_model, qs_model, expectation: bool = False,
                   scan_fn=scan, feedbacks: tuple[str, ...] = FEEDBACKS[:2],
-                  with_ground_truth: bool = False, dtype="float32", score_batch: int = 0):
+                  with_ground_truth: bool = False, dtype="float32", score_batch: int = 0,
+                  scan_batch: int = 0):
     """:attr:`LoopParts.evaluate`: ``(poses (F, P, R, d), phantoms (P,), variables) -> (q (F, P,
     R), truth)``, q in ``dtype`` (the BO's). Arguments as in :func:`make_closed_loop`.
 
@@ -161,10 +162,12 @@ def make_evaluate(scan_config: ScanConfig, qc_model, qs_model, expectation: bool
     blocks of that many, the rest in one smaller block), so their activation memory and the
     shapes XLA compiles them for no longer grow with the runs; 0 (default): each feedback's
     P·R images in one batch. The scores are the same either way (each image is scored on its
-    own; eval-mode BatchNorm), up to float round-off."""
+    own; eval-mode BatchNorm), up to float round-off. ``scan_batch``: likewise for the simulator,
+    at most this many poses per phantom settled and imaged at once (0: all F·R of a phantom)."""
     _check_feedbacks(feedbacks)
-    if score_batch < 0:
-        raise ValueError(f"score_batch must be >= 0 (0: one batch), got {score_batch}")
+    for name, b in (("score_batch", score_batch), ("scan_batch", scan_batch)):
+        if b < 0:
+            raise ValueError(f"{name} must be >= 0 (0: one batch), got {b}")
     dtype = jnp.dtype(dtype)
 
     def batched(score):
@@ -174,7 +177,12 @@ def make_evaluate(scan_config: ScanConfig, qc_model, qs_model, expectation: bool
 
     # (P,) phantoms × (P, F·R) poses: two vmap levels, not three (each level re-batches the
     # whole simulator, the biggest traced function); the phantom-only work stays per phantom
-    scan_cells = jax.vmap(jax.vmap(scan_fn, in_axes=(None, 0, None)), in_axes=(0, 0, None))
+    if scan_batch == 0:
+        scan_cells = jax.vmap(jax.vmap(scan_fn, in_axes=(None, 0, None)), in_axes=(0, 0, None))
+    else:
+        def scan_cells(phantoms, poses, sc):
+            return jax.vmap(lambda ph, ps: jax.lax.map(lambda p: scan_fn(ph, p, sc), ps,
+                                                       batch_size=scan_batch))(phantoms, poses)
 
     def evaluate(poses, phantoms, variables):
         F, P, R = poses.shape[:3]
@@ -212,7 +220,8 @@ def _stacked(steps):
 def make_loop_parts(scan_config: ScanConfig, bo_config: bo.BOConfig, method: str, qc_model,
                     qs_model, expectation: bool = False, scan_fn=scan,
                     feedbacks: tuple[str, ...] = FEEDBACKS[:2],
-                    with_ground_truth: bool = False, score_batch: int = 0) -> LoopParts:
+                    with_ground_truth: bool = False, score_batch: int = 0,
+                    scan_batch: int = 0) -> LoopParts:
     """The :class:`LoopParts` of one method (arguments as in :func:`make_closed_loop`).
 
     :func:`make_closed_loop` scans them in one program; :func:`run_parts` calls them from a host
@@ -258,7 +267,7 @@ def make_loop_parts(scan_config: ScanConfig, bo_config: bo.BOConfig, method: str
         return trace if truths is None else (trace, jax.tree.map(_steps_last, _stacked(truths)))
 
     evaluate = make_evaluate(scan_config, qc_model, qs_model, expectation, scan_fn, feedbacks,
-                             with_ground_truth, dtype, score_batch)
+                             with_ground_truth, dtype, score_batch, scan_batch)
     return LoopParts(init, acquire, evaluate, update, finish)
 
 
@@ -298,14 +307,15 @@ def run_parts(parts: LoopParts, n_total: int, keys, phantoms, variables, dk_para
 def make_closed_loop(scan_config: ScanConfig, bo_config: bo.BOConfig, method: str, qc_model,
                      qs_model, expectation: bool = False, scan_fn=scan,
                      feedbacks: tuple[str, ...] = FEEDBACKS[:2], with_ground_truth: bool = False,
-                     score_batch: int = 0):
+                     score_batch: int = 0, scan_batch: int = 0):
     """The study program for one method (see the module docstring for shapes); not yet jitted.
 
     ``bo_config``: the budget and maximiser sizes; ``bo.method_config(method, bo_config)`` adds
     the method's own settings. ``feedbacks``: the F rows, in order (static: row f is scored by
     its own estimator). ``scan_fn``: see :func:`make_objective`.
 
-    ``score_batch``: the estimators' largest batch (:func:`make_evaluate`; 0: all images).
+    ``score_batch``, ``scan_batch``: the estimators' and the simulator's largest batch
+    (:func:`make_evaluate`; 0: all at once).
 
     ``with_ground_truth``: the program returns ``(trace, (quality, grade))`` with the simulator's
     label of every evaluated image, ``(F, P, R, n_init + n_steps)`` in the trace's pose order —
@@ -317,7 +327,7 @@ def make_closed_loop(scan_config: ScanConfig, bo_config: bo.BOConfig, method: st
     the same parts from a host loop.
     """
     parts = make_loop_parts(scan_config, bo_config, method, qc_model, qs_model, expectation,
-                            scan_fn, feedbacks, with_ground_truth, score_batch)
+                            scan_fn, feedbacks, with_ground_truth, score_batch, scan_batch)
     n_init = bo_config.n_init
 
     def study(keys, phantoms, variables, dk_params):

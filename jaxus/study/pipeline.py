@@ -68,15 +68,17 @@ def stage_dirs(config: StudyConfig, n_dev: int = 1) -> dict[str, tuple[str, dict
     ``n_dev``: the devices the BO runs are sharded over. Sharded runs agree with one device's only
     to float32 rounding (which BO amplifies), so with more than one device the count joins the
     BO stage's hash: a study never reuses runs computed on another number of devices. The same
-    holds for a nonzero ``score_batch`` (the estimators' blocks; 0 keeps the hashes of before)."""
+    holds for a nonzero ``score_batch`` or ``scan_batch`` (the estimators' and the simulator's
+    blocks; 0 keeps the hashes of before)."""
     full = config.to_dict()
     out: dict[str, tuple[str, dict]] = {}
     for s in STAGES:
         d = {k: full[k] for k in STAGE_FIELDS[s]}
         if s == "bo" and n_dev > 1:
             d["devices"] = n_dev
-        if s == "bo" and config.score_batch:  # the same scores only to float32 rounding
-            d["score_batch"] = config.score_batch
+        for k in ("score_batch", "scan_batch"):  # the same q only to float32 rounding
+            if s == "bo" and getattr(config, k):
+                d[k] = getattr(config, k)
         d["upstream"] = {u: out[u][0] for u in UPSTREAM[s]}
         if s == "dataset":  # a new simulated world invalidates every stage (all are downstream)
             from jaxus.phantom import SIMULATOR_VERSION
@@ -338,8 +340,9 @@ def method_dir(config: StudyConfig, out: Path, inputs: dict, method: str, n_dev:
     d = {k: full[k] for k in STAGE_FIELDS["bo"] if k != "methods"}
     if n_dev > 1:
         d["devices"] = n_dev
-    if config.score_batch:
-        d["score_batch"] = config.score_batch
+    for k in ("score_batch", "scan_batch"):
+        if getattr(config, k):
+            d[k] = getattr(config, k)
     d["upstream"] = {u: Path(inputs[u]).name for u in UPSTREAM["bo"]}
     d["method"] = method
     return Path(out) / METHOD_CACHE / f"{method}-{config_hash(d)}"
@@ -422,7 +425,7 @@ def _lower_evaluate(config: StudyConfig, models, mesh, placed, cache_key: str = 
                                  sharding=sharding.run_sharding(mesh, 2))
     fn = make_evaluate(scan_config(config), mc, ms, config.qc_expectation, scan_fn,
                        feedbacks=config.feedbacks, with_ground_truth=True, dtype=bc.dtype,
-                       score_batch=config.score_batch)
+                       score_batch=config.score_batch, scan_batch=config.scan_batch)
     t0 = time.perf_counter()
     lowered, how, out = _lower_part(fn, (poses, phantoms, variables), RUN_AXES.evaluate, mesh,
                                     f"study-eval:{cache_key}" if cache_key else "")
