@@ -205,6 +205,21 @@ def test_scores_in_blocks_equal_one_batch_and_each_image_alone(loop):
     for name in ("score_batch", "scan_batch"):
         with pytest.raises(ValueError, match=name):
             make_evaluate(SC, mc, ms, **{name: -1})
+    # in blocks with a remainder (10 poses per phantom in blocks of 4): the simulator is traced
+    # once (padded blocks, no second copy for the rest), and the blocks are a loop in the program
+    traces = []
+
+    def counted_scan(ph, pose, sc):
+        traces.append(1)
+        return fake_scan(ph, pose, sc)
+
+    args = (poses, loop["phantoms"], loop["variables"])
+    for b in (0, 4):
+        traces.clear()
+        jaxpr = str(jax.make_jaxpr(make_evaluate(SC, mc, ms, True, counted_scan, scan_batch=b,
+                                                 score_batch=b))(*args))
+        assert len(traces) == 1, (b, len(traces))
+        assert (" scan[" in jaxpr) == (b > 0)
 
 
 def test_feedback_rows_must_match_the_keys(loop):
@@ -273,6 +288,14 @@ def test_stage_hashes_follow_dependencies():
             study_config.preset("quick", **{name: -1})
     assert (pipeline.stage_dirs(study_config.preset("quick", score_batch=64))["bo"]
             != pipeline.stage_dirs(study_config.preset("quick", scan_batch=64))["bo"])
+    # each method's cached runs (and the evaluate program's export key) follow them too
+    inputs = {u: f"/x/{u}-0" for u in pipeline.UPSTREAM["bo"]}
+    md = [pipeline.method_dir(study_config.preset("quick", **k), "/x", inputs, "rbf")
+          for k in ({}, {"score_batch": 64}, {"scan_batch": 64})]
+    assert len(set(md)) == 3
+    for bad in (2.5, True, "8"):
+        with pytest.raises(ValueError, match="scan_batch"):
+            study_config.preset("quick", scan_batch=bad)
 
 
 def test_overrides_parse_validate_and_rehash():

@@ -48,8 +48,8 @@ class StudyConfig:
         and compile-size setting for large ``runs``: the scores are the same up to float
         round-off, which BO amplifies, so a nonzero value joins the BO stage's hash (as a device
         count above 1 does).
-      scan_batch: likewise for the simulator in the BO loop: at most this many poses per phantom
-        settled and imaged at once (0: all of them).
+      scan_batch: likewise for the simulator in the BO loop: at most this many poses of each
+        phantom settled and imaged at once, P × scan_batch in all (0: all of them).
       gt_chunk: unused since session 8 (the ground truth comes out of each method's loop program);
         kept so that configs that set it still load.
     """
@@ -121,9 +121,10 @@ class StudyConfig:
             raise ValueError(f"settle must be one of {SETTLE_METHODS} (got {self.settle!r}) and "
                              f"settle_iterations >= 1 (got {self.settle_iterations})")
         for name in ("score_batch", "scan_batch"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0 (0: all in one batch), got "
-                                 f"{getattr(self, name)}")
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ValueError(f"{name} must be an integer >= 0 (0: all in one batch), got "
+                                 f"{v!r}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
 

@@ -151,6 +151,28 @@ def _check_feedbacks(feedbacks: tuple[str, ...]) -> None:
         raise ValueError(f"feedback must be one of {FEEDBACKS}, got {unknown}")
 
 
+def _in_blocks(fn, xs, block: int):
+    """``jax.vmap(fn)(xs)`` computed at most ``block`` items at a time (0: all at once).
+
+    The n items of ``xs`` (a pytree, leading axis n) are padded with copies of item 0 to a
+    multiple of ``block`` and scanned over in blocks (``lax.map`` of the vmapped ``fn``), then cut
+    back to n: one traced and compiled copy of ``fn`` whatever n is (``lax.map``'s own
+    ``batch_size`` adds a second, unscanned copy for the remainder)."""
+    n = jax.tree.leaves(xs)[0].shape[0]
+    if block == 0 or block >= n:
+        return jax.vmap(fn)(xs)
+    n_blocks = -(-n // block)
+    pad = n_blocks * block - n
+
+    def to_blocks(a):
+        if pad:
+            a = jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])])
+        return a.reshape((n_blocks, block) + a.shape[1:])
+
+    out = jax.lax.map(jax.vmap(fn), jax.tree.map(to_blocks, xs))
+    return jax.tree.map(lambda a: a.reshape((n_blocks * block,) + a.shape[2:])[:n], out)
+
+
 def make_evaluate(scan_config: ScanConfig, qc_model, qs_model, expectation: bool = False,
                   scan_fn=scan, feedbacks: tuple[str, ...] = FEEDBACKS[:2],
                   with_ground_truth: bool = False, dtype="float32", score_batch: int = 0,
@@ -158,12 +180,13 @@ def make_evaluate(scan_config: ScanConfig, qc_model, qs_model, expectation: bool
     """:attr:`LoopParts.evaluate`: ``(poses (F, P, R, d), phantoms (P,), variables) -> (q (F, P,
     R), truth)``, q in ``dtype`` (the BO's). Arguments as in :func:`make_closed_loop`.
 
-    ``score_batch``: the estimators score at most this many images at once (``lax.map`` over
-    blocks of that many, the rest in one smaller block), so their activation memory and the
-    shapes XLA compiles them for no longer grow with the runs; 0 (default): each feedback's
-    P·R images in one batch. The scores are the same either way (each image is scored on its
-    own; eval-mode BatchNorm), up to float round-off. ``scan_batch``: likewise for the simulator,
-    at most this many poses per phantom settled and imaged at once (0: all F·R of a phantom)."""
+    ``score_batch``: the estimators score at most this many images at once (blocks scanned
+    over, the last padded; :func:`_in_blocks`), so their activation memory and the shapes XLA
+    compiles them for no longer grow with the runs; 0 (default): each feedback's P·R images in
+    one batch. The scores are the same either way (each image is scored on its own; eval-mode
+    BatchNorm), up to float round-off. ``scan_batch``: likewise for the simulator, at most this
+    many poses of each phantom settled and imaged at once, i.e. P × ``scan_batch`` in all (0: all
+    F·R poses of every phantom)."""
     _check_feedbacks(feedbacks)
     for name, b in (("score_batch", score_batch), ("scan_batch", scan_batch)):
         if b < 0:
@@ -171,9 +194,7 @@ def make_evaluate(scan_config: ScanConfig, qc_model, qs_model, expectation: bool
     dtype = jnp.dtype(dtype)
 
     def batched(score):
-        if score_batch == 0:
-            return jax.vmap(score)
-        return lambda images: jax.lax.map(score, images, batch_size=score_batch)
+        return lambda images: _in_blocks(score, images, score_batch)
 
     # (P,) phantoms × (P, F·R) poses: two vmap levels, not three (each level re-batches the
     # whole simulator, the biggest traced function); the phantom-only work stays per phantom
@@ -181,8 +202,8 @@ def make_evaluate(scan_config: ScanConfig, qc_model, qs_model, expectation: bool
         scan_cells = jax.vmap(jax.vmap(scan_fn, in_axes=(None, 0, None)), in_axes=(0, 0, None))
     else:
         def scan_cells(phantoms, poses, sc):
-            return jax.vmap(lambda ph, ps: jax.lax.map(lambda p: scan_fn(ph, p, sc), ps,
-                                                       batch_size=scan_batch))(phantoms, poses)
+            return jax.vmap(lambda ph, ps: _in_blocks(lambda p: scan_fn(ph, p, sc), ps,
+                                                      scan_batch))(phantoms, poses)
 
     def evaluate(poses, phantoms, variables):
         F, P, R = poses.shape[:3]
