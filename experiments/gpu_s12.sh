@@ -9,8 +9,8 @@
 #      bilinear_scale since session 13; C5, part_c3 with C3_CONFIGS=bilinear; session 12's BP, at
 #      norm 1, still underfit at 60 epochs), then
 #      Table II's U-Nets with a longer schedule (C4);
-#   3. alone, last: the paper-size closed loop at 10 002 runs with the estimators and the
-#      simulator in blocks of 256 (A3, --score-batch 256 --scan-batch 256; session 12 ran 3 000 in
+#   3. alone, last: the paper-size closed loop at 10 002 runs with the estimators (256 images) and the
+#      simulator (256 poses per phantom) in blocks (A3, --score-batch 256 --scan-batch 256; 3 000 ran in
 #      48.5 GB and 10 002 in one batch did not compile), ≤ 7 min; then G: the same seed twice, with and without
 #      --deterministic (XLA's deterministic GPU ops), for the simulator and IQE training, ≈ 3 min.
 # Usage: bash experiments/device_job.sh start 'bash experiments/gpu_s12.sh /tmp/job/out' wait 530
