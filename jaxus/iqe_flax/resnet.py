@@ -77,15 +77,6 @@ class ClassifierConfig:
         if not (math.isfinite(self.bilinear_scale) and self.bilinear_scale > 0):
             raise ValueError(f"bilinear_scale must be finite and > 0, got {self.bilinear_scale!r}")
 
-    def __repr__(self) -> str:
-        # the dataclass repr, less bilinear_scale where it changes nothing (pooling "ssop" or
-        # "gap") or is the behaviour from before the field (1): train.run_fingerprint hashes
-        # repr(model), so checkpoints of those models written before the field still resume
-        skip = self.pooling != "bilinear" or self.bilinear_scale == 1.0
-        items = ", ".join(f"{f.name}={getattr(self, f.name)!r}" for f in dataclasses.fields(self)
-                          if f.repr and not (skip and f.name == "bilinear_scale"))
-        return f"{type(self).__qualname__}({items})"
-
 
 class Bottleneck(nn.Module):
     """1×1 → 3×3 (stride) → 1×1 (×4) bottleneck, projection shortcut, zero-init last BN scale."""

@@ -439,8 +439,20 @@ def run_fingerprint(model, images: np.ndarray, targets: np.ndarray, labels: np.n
     tc = dataclasses.asdict(cfg)
     if cfg.schedule == "plateau":
         tc.pop("epochs")
-    return {"train_config": tc, "model": hashlib.sha256(repr(model).encode()).hexdigest()[:16],
+    return {"train_config": tc,
+            "model": hashlib.sha256(_model_text(model).encode()).hexdigest()[:16],
             "data": digest(images, targets, labels)}
+
+
+def _model_text(model) -> str:
+    """``repr(model)`` as the code before ``ClassifierConfig.bilinear_scale`` printed it wherever
+    the field gives that code's model (pooling other than bilinear, or a gain of 1), so that
+    checkpoints written then still resume; other models print the field."""
+    text, c = repr(model), getattr(model, "config", None)
+    scale = getattr(c, "bilinear_scale", None)
+    if scale is not None and (c.pooling != "bilinear" or scale == 1.0):
+        text = text.replace(f", bilinear_scale={scale!r}", "")
+    return text
 
 
 def _check_fingerprint(ckpt_dir: Path, progress: dict, want: dict) -> None:

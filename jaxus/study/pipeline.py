@@ -62,6 +62,14 @@ def n_devices(devices=None) -> int:
     return jax.device_count() if devices is None else int(devices)
 
 
+def _rounding_settings(config: StudyConfig, n_dev: int) -> dict:
+    """The BO runs' settings that change their numbers only by float32 rounding (which BO
+    amplifies): hashed where set, left out at their defaults so that those hashes stay as before."""
+    d = {"devices": n_dev} if n_dev > 1 else {}
+    d.update({k: getattr(config, k) for k in ("score_batch", "scan_batch") if getattr(config, k)})
+    return d
+
+
 def stage_dirs(config: StudyConfig, n_dev: int = 1) -> dict[str, tuple[str, dict]]:
     """``{stage: (dirname, stage config)}``; the hash chains through the upstream stages.
 
@@ -74,11 +82,8 @@ def stage_dirs(config: StudyConfig, n_dev: int = 1) -> dict[str, tuple[str, dict
     out: dict[str, tuple[str, dict]] = {}
     for s in STAGES:
         d = {k: full[k] for k in STAGE_FIELDS[s]}
-        if s == "bo" and n_dev > 1:
-            d["devices"] = n_dev
-        for k in ("score_batch", "scan_batch"):  # the same q only to float32 rounding
-            if s == "bo" and getattr(config, k):
-                d[k] = getattr(config, k)
+        if s == "bo":
+            d.update(_rounding_settings(config, n_dev))
         d["upstream"] = {u: out[u][0] for u in UPSTREAM[s]}
         if s == "dataset":  # a new simulated world invalidates every stage (all are downstream)
             from jaxus.phantom import SIMULATOR_VERSION
@@ -338,11 +343,7 @@ def method_dir(config: StudyConfig, out: Path, inputs: dict, method: str, n_dev:
     without the method list, the upstream stages, the method and (if > 1) the device count."""
     full = config.to_dict()
     d = {k: full[k] for k in STAGE_FIELDS["bo"] if k != "methods"}
-    if n_dev > 1:
-        d["devices"] = n_dev
-    for k in ("score_batch", "scan_batch"):
-        if getattr(config, k):
-            d[k] = getattr(config, k)
+    d.update(_rounding_settings(config, n_dev))
     d["upstream"] = {u: Path(inputs[u]).name for u in UPSTREAM["bo"]}
     d["method"] = method
     return Path(out) / METHOD_CACHE / f"{method}-{config_hash(d)}"
