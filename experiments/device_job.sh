@@ -6,6 +6,9 @@
 # Usage (repository root, on the device machine):
 #   bash experiments/device_job.sh start 'bash experiments/study_paper_gpu.sh /tmp/job/out'
 #   bash experiments/device_job.sh wait 560
+# The device machine gets a copy of the working tree, 64 MiB at most with the carried .whl/ (26 MB):
+# since session 14 the committed raw results (experiments/results/, 55 MB) push it over, so move
+# that folder aside for the call (mv experiments/results /tmp/r; ...; mv /tmp/r experiments/results).
 set -u
 job=/tmp/job
 # The device returns files up to a size limit (a 14 MB job.tar.gz did not come back): files over
