@@ -322,6 +322,28 @@ def test_fingerprint_refuses_other_early_stopping_settings(tmp_path):
                   ckpt_dir=tmp_path / "cos", progress=False)
 
 
+def test_refused_bilinear_resume_names_the_old_gain(tmp_path):
+    # a BP checkpoint written at bilinear_scale 1 (the old default) and resumed at 8: the refusal
+    # says how to resume it; a BP checkpoint of another architecture gets the plain message
+    images, grades, _ = tiny_data()
+    cfg = train.default_train_config("classifier-bilinear", epochs=1, **FAST)
+
+    def bp(scale, width=4):
+        return build_model("classifier-bilinear", default_config(
+            "classifier-bilinear", stage_sizes=(1,), width=width, input=INP,
+            bilinear_scale=scale))
+    for written, hint in ((bp(1.0), True), (bp(1.0, width=8), False), (bp(8.0, width=8), False)):
+        ck = tmp_path / f"ck{len(list(tmp_path.iterdir()))}"
+        train.fit(written, images, grades, cfg, ckpt_dir=ck, progress=False)
+        with pytest.raises(train.CheckpointMismatch, match="model differs") as err:
+            train.fit(bp(8.0), images, grades, dataclasses.replace(cfg, epochs=2), ckpt_dir=ck,
+                      progress=False)
+        assert ("--bilinear-scale 1" in str(err.value)) == hint, str(err.value)
+    _, h = train.fit(bp(1.0), images, grades, dataclasses.replace(cfg, epochs=2),
+                     ckpt_dir=tmp_path / "ck0", progress=False)  # the hint's advice resumes it
+    assert len(h["loss"]) == 2
+
+
 def test_checkpoint_without_the_new_fields_still_resumes(tmp_path):
     """A checkpoint written before the convergence options (no such keys in its fingerprint)
     resumes a default run: the study's interrupted stages keep working."""

@@ -455,7 +455,18 @@ def _model_text(model) -> str:
     return text
 
 
-def _check_fingerprint(ckpt_dir: Path, progress: dict, want: dict) -> None:
+def _scale_one_model_hash(model) -> str | None:
+    """The model hash of ``model`` at ``bilinear_scale`` 1 (the gain before it was 8) where it is a
+    bilinear classifier at another gain, else None: names the cause of a refused resume."""
+    c = getattr(model, "config", None)
+    if getattr(c, "pooling", None) != "bilinear" or getattr(c, "bilinear_scale", 1.0) == 1.0:
+        return None
+    legacy = model.clone(config=dataclasses.replace(c, bilinear_scale=1.0))
+    return hashlib.sha256(_model_text(legacy).encode()).hexdigest()[:16]
+
+
+def _check_fingerprint(ckpt_dir: Path, progress: dict, want: dict,
+                       scale_one_hash: str | None = None) -> None:
     have = progress.get("fingerprint")
     if have is None:
         raise CheckpointMismatch(f"{ckpt_dir}: checkpoint has no run fingerprint (written by an "
@@ -465,9 +476,13 @@ def _check_fingerprint(ckpt_dir: Path, progress: dict, want: dict) -> None:
         old = have["train_config"].get(k, _ADDED_DEFAULTS.get(k))
         if old != v:
             diffs.append(f"{k} {old!r} != {v!r}")
-    for k in ("model", "data"):
-        if have.get(k) != want[k]:
-            diffs.append(f"{k} differs")
+    if have.get("model") != want["model"]:
+        legacy = scale_one_hash is not None and have.get("model") == scale_one_hash
+        diffs.append("model differs" if not legacy else
+                     "model differs: the checkpoint's is this bilinear model at bilinear_scale 1, "
+                     "the default before it became 8; pass --bilinear-scale 1 to resume it")
+    if have.get("data") != want["data"]:
+        diffs.append("data differs")
     if diffs:
         raise CheckpointMismatch(f"{ckpt_dir}: checkpoint was written by another run ("
                                  + "; ".join(diffs) + "); delete it or start fresh (--fresh)")
@@ -542,7 +557,8 @@ def fit(model, images: np.ndarray, targets: np.ndarray, cfg: TrainConfig, *,
     if ckpt_dir is not None and not fresh:
         pf = ckpt_dir / "progress.json"
         if pf.is_file():
-            _check_fingerprint(ckpt_dir, json.loads(pf.read_text()), fingerprint)
+            _check_fingerprint(ckpt_dir, json.loads(pf.read_text()), fingerprint,
+                               _scale_one_model_hash(model))
         restored = _load_checkpoint(ckpt_dir, {"state": state, "best": best} if validate else state)
         if restored is not None:
             blob, prog = restored
