@@ -32,6 +32,8 @@
 #                      C3_CONFIGS=bilinear for RN50+BP, C3_DIR=NAME for another output folder
 #   part_c4            Table II only, longer: U-Nets ≤ 40 epochs, patience 8, not before epoch 10
 #                      (session 11's L_DC hit its 20-epoch cap still improving; issue 15)
+#   part_c6 [CONFIGS]  part_c4 monitoring the validation loss (default L_DJB only; `part_c6 dc`
+#                      is the L_DC run session 14 could not fit)
 out=${1:?output dir}
 mkdir -p "$out"/{A,B,C,C2,D}
 export PYTHONPATH=${PYTHONPATH:-/tmp/site:$PWD} PYTHONUNBUFFERED=1
@@ -163,6 +165,16 @@ part_c4() {
     IQE_SKIP_CLS=1 IQE_UNET_CONFIGS=djb,dc bash $E/gpu_iqe_converge.sh "$out/C4" 3 "${C4_BUDGET:-600}" \
     > "$out/C4/run.log" 2>&1
   stamp "C4 rc=$?"
+}
+
+part_c6() {  # [CONFIGS=djb]: part_c4 monitoring the validation loss (session 14 ran L_DJB, 286 s:
+  # C4's Dice monitor stopped two folds of each loss at epochs 10-12 on an early peak)
+  stamp "C6 start"
+  mkdir -p "$out/C6"
+  XLA_PYTHON_CLIENT_PREALLOCATE=false IQE_EPOCHS=40 IQE_PATIENCE=8 IQE_UNET_MIN_EPOCHS=10 IQE_MONITOR=loss \
+    IQE_SKIP_CLS=1 IQE_UNET_CONFIGS="${1:-djb}" bash $E/gpu_iqe_converge.sh "$out/C6" 3 "${C6_BUDGET:-600}" \
+    > "$out/C6/run.log" 2>&1
+  stamp "C6 rc=$?"
 }
 
 part_c() {
