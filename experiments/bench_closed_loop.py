@@ -44,6 +44,26 @@ from jaxus.study.loop import make_closed_loop
 IN_AXES = (2, None, None, None)  # keys (F, P, R, 2) split on R; the rest replicated
 
 
+def random_estimators(cfg, dtype: str | None = None):
+    """``(qc model, qs model, variables)``: RN50+SSoP and the U-Net at the sizes ``cfg`` (a
+    StudyConfig) trains, randomly initialised (the time and memory do not depend on the weights);
+    ``dtype`` overrides their compute dtype."""
+    models = {}
+    for name, kind in (("qc", "classifier-ssop"), ("qs", "unet")):
+        over = pipeline._iqe_overrides(cfg, kind)
+        if dtype:
+            over["dtype"] = dtype
+        models[name] = estimator.build_model(kind, estimator.default_config(kind, **over))
+    mc, ms = models["qc"], models["qs"]
+    return mc, ms, {"qc": estimator.init_variables(mc, 0), "qs": estimator.init_variables(ms, 1)}
+
+
+def blocks_key(score_batch: int, scan_batch: int) -> str:
+    """The export-cache key's suffix for nonzero blocks ("" for none: the keys of before)."""
+    return "".join(f":{k}={v}" for k, v in (("score_batch", score_batch),
+                                            ("scan_batch", scan_batch)) if v)
+
+
 def build(preset: str, runs: int, kernel: str, steps: int = 50, settle: str = "equilibrium",
           dtype: str | None = None, seed: int = 0, simulator: str = "mjx", score_batch: int = 0,
           scan_batch: int = 0):
@@ -53,14 +73,7 @@ def build(preset: str, runs: int, kernel: str, steps: int = 50, settle: str = "e
     MJX (tests/helpers.fake_scan; a cheap compile for CPU checks of the plumbing)."""
     cfg = study_config.preset(preset, n_steps=steps, settle=settle, score_batch=score_batch,
                               scan_batch=scan_batch)
-    models = {}
-    for name, kind in (("qc", "classifier-ssop"), ("qs", "unet")):
-        over = pipeline._iqe_overrides(cfg, kind)
-        if dtype:
-            over["dtype"] = dtype
-        models[name] = estimator.build_model(kind, estimator.default_config(kind, **over))
-    mc, ms = models["qc"], models["qs"]
-    variables = {"qc": estimator.init_variables(mc, 0), "qs": estimator.init_variables(ms, 1)}
+    mc, ms, variables = random_estimators(cfg, dtype)
     dk = deep_kernel.init(jax.random.PRNGKey(2), hidden=cfg.dk_hidden)
     dk_params = jax.tree.map(lambda a: jnp.stack([a, a]), dk)
     phantoms = stack_phantoms([PHANTOMS[p] for p in ("P0", "P1", "P2")])
@@ -100,8 +113,7 @@ def bench_parts(args, ctx, study_args, cache_dir):
     key = ""
     if cache_dir is not None and not args.no_exported:
         key = (f"bench-parts:{args.preset}:{args.kernel}:{args.steps}:{args.settle}:"
-               f"{mc.config.dtype}" + (f":score_batch={args.score_batch}" if args.score_batch else "")
-               + (f":scan_batch={args.scan_batch}" if args.scan_batch else ""))
+               f"{mc.config.dtype}" + blocks_key(args.score_batch, args.scan_batch))
     shared = {}
 
     def lower(name):
@@ -226,8 +238,7 @@ def main(argv=None):
 
         key = (f"bench-closed-loop:{args.preset}:{args.kernel}:{args.steps}:{args.settle}:"
                f"{info['iqe_dtype']}:{args.simulator}:{args.devices}"
-               + (f":score_batch={args.score_batch}" if args.score_batch else "")
-               + (f":scan_batch={args.scan_batch}" if args.scan_batch else ""))
+               + blocks_key(args.score_batch, args.scan_batch))
         t_exp = time.perf_counter()
         study, how = compile_cache.exported(study, (keys, phantoms, variables, dk_params), key)
         t_exp = time.perf_counter() - t_exp

@@ -16,8 +16,8 @@ import time
 
 import jax
 import jax.numpy as jnp
+from bench_closed_loop import random_estimators
 
-from jaxus.iqe_flax import estimator
 from jaxus.phantom import PHANTOMS, stack_phantoms
 from jaxus.study import config as study_config
 from jaxus.study import pipeline
@@ -26,12 +26,7 @@ from jaxus.study.loop import make_evaluate
 
 def measure(preset: str, runs: int, score_batch: int, scan_batch: int = 0) -> dict:
     cfg = study_config.preset(preset, score_batch=score_batch, scan_batch=scan_batch)
-    models = {}
-    for name, kind in (("qc", "classifier-ssop"), ("qs", "unet")):
-        over = pipeline._iqe_overrides(cfg, kind)
-        models[name] = estimator.build_model(kind, estimator.default_config(kind, **over))
-    mc, ms = models["qc"], models["qs"]
-    variables = {"qc": estimator.init_variables(mc, 0), "qs": estimator.init_variables(ms, 1)}
+    mc, ms, variables = random_estimators(cfg)
     phantoms = stack_phantoms([PHANTOMS[p] for p in ("P0", "P1", "P2")])
     bc = pipeline.bo_config(cfg)
     poses = jax.ShapeDtypeStruct((2, 3, runs, bc.box.dim), jnp.dtype(bc.dtype))

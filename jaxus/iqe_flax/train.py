@@ -440,8 +440,12 @@ def run_fingerprint(model, images: np.ndarray, targets: np.ndarray, labels: np.n
     if cfg.schedule == "plateau":
         tc.pop("epochs")
     return {"train_config": tc,
-            "model": hashlib.sha256(_model_text(model).encode()).hexdigest()[:16],
+            "model": _model_hash(model),
             "data": digest(images, targets, labels)}
+
+
+def _model_hash(model) -> str:
+    return hashlib.sha256(_model_text(model).encode()).hexdigest()[:16]
 
 
 def _model_text(model) -> str:
@@ -461,8 +465,7 @@ def _scale_one_model_hash(model) -> str | None:
     c = getattr(model, "config", None)
     if getattr(c, "pooling", None) != "bilinear" or getattr(c, "bilinear_scale", 1.0) == 1.0:
         return None
-    legacy = model.clone(config=dataclasses.replace(c, bilinear_scale=1.0))
-    return hashlib.sha256(_model_text(legacy).encode()).hexdigest()[:16]
+    return _model_hash(model.clone(config=dataclasses.replace(c, bilinear_scale=1.0)))
 
 
 def _check_fingerprint(ckpt_dir: Path, progress: dict, want: dict,
